@@ -10,6 +10,7 @@ import torch
 
 from phs_torch import ExactPHSModel, fit_exact
 from phs_torch.config import ConfigError, build_structure
+from phs_torch.training import collapsed_bound, variational_elbo_loss
 from phs_torch.lightning import (
     ExactPHSLightningModule,
     PHSDataModule,
@@ -148,6 +149,34 @@ def test_variational_module_trains_and_round_trips(tmp_path, datamodule):
     assert type(loaded) is VariationalPHSLightningModule and loaded.num_data == 81
     for key, value in predictions(loaded).items():
         assert torch.equal(before[key], value), key
+
+
+def test_variational_warm_start_sets_the_optimal_q_for_all_data(tmp_path):
+    dm = PHSDataModule(source="magnet", source_options=SOURCE, batch_size=27)
+    dm.setup("fit")
+    data = dm.train_data
+    cold = VariationalPHSLightningModule(MAGNET, num_inducing=16, variational_distribution="natural").attach(data)
+    warm = VariationalPHSLightningModule(MAGNET, num_inducing=16, variational_distribution="natural",
+                                         warm_start_points=40).attach(data)
+    x, noise = data.x, data.regression_noise
+    y = data.dx - warm.model.structure.input_term(x, data.u)
+    with torch.no_grad():
+        bound_cold = float(collapsed_bound(cold.model, x, y, noise))
+        bound_warm = float(collapsed_bound(warm.model, x, y, noise))
+        # q(v) is set to its optimum for all 81 points (not the 40 of the fit): there gpytorch's ELBO
+        # (an independent computation) equals the collapsed bound
+        elbo = -float(variational_elbo_loss(warm.model, warm._mll(), x, y, noise))
+    assert bound_warm > bound_cold + 0.1
+    assert elbo == pytest.approx(bound_warm, abs=1e-7)
+    assert warm.model.training  # the warm start leaves the mode as it found it
+    warm.eval()  # the Trainer must train it in train mode even so
+    t = trainer(tmp_path, max_epochs=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t.fit(warm, datamodule=dm)
+    assert torch.isfinite(t.callback_metrics["train/loss"])
+    with pytest.raises(ConfigError, match="model.warm_start_points"):
+        VariationalPHSLightningModule(MAGNET, warm_start_points=0)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

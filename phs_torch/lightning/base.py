@@ -137,6 +137,11 @@ class PHSLightningModule(pl.LightningModule):
             raise RuntimeError(f"{type(self).__name__} has no model yet: train it, `attach(data)` or load a checkpoint")
         return self.model
 
+    def on_train_start(self) -> None:
+        # Lightning keeps each submodule's train/eval mode as it finds it; a GP in eval mode would
+        # train on its predictive distribution (exact) or on stale cached factors (variational).
+        self._require_model().train()
+
     # ------------------------------------------------------------------ checkpoints
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self._require_model()

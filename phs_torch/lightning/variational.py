@@ -30,6 +30,7 @@ from ..config import ConfigError
 from ..data import PHSData
 from ..models.initialization import initialize_from_data
 from ..models.variational import VariationalPHSModel, select_inducing_points
+from ..training.collapsed import collapsed_warm_start
 from ..training.variational import variational_elbo_loss
 from .base import PHSLightningModule, evaluation_step
 
@@ -47,7 +48,12 @@ class VariationalPHSLightningModule(PHSLightningModule):
         variational_distribution: ``"cholesky"`` (Adam on everything) or ``"natural"`` (NGD + Adam).
         learn_inducing_locations: whether the inducing points move.
         derivative_noise: pass the derivative estimator's variances as known noise per output.
-        inducing_seed: seed of the k-means initialisation.
+        inducing_seed: seed of the k-means initialisation (and of the warm start's subset).
+        warm_start_points: if given, the model is built with hyperparameters, J/R entries and Z
+            fitted by L-BFGS on the collapsed bound of a random subset of this many points and q(v)
+            at its optimum for all data (:func:`phs_torch.training.collapsed_warm_start`); the
+            minibatch epochs then refine. Without it, Adam must move the signal variance far from
+            its data-based start and converges slowly.
     """
 
     model: VariationalPHSModel | None
@@ -62,6 +68,7 @@ class VariationalPHSLightningModule(PHSLightningModule):
         learn_inducing_locations: bool = True,
         derivative_noise: bool = True,
         inducing_seed: int = 0,
+        warm_start_points: int | None = None,
     ) -> None:
         super().__init__(structure)
         if isinstance(num_inducing, bool) or num_inducing < 1:
@@ -72,6 +79,9 @@ class VariationalPHSLightningModule(PHSLightningModule):
             raise ConfigError(f"model.natural_lr: must be positive; got {natural_lr}")
         if variational_distribution not in ("cholesky", "natural"):
             raise ConfigError(f"model.variational_distribution: must be 'cholesky' or 'natural'; got {variational_distribution!r}")
+        if warm_start_points is not None and (isinstance(warm_start_points, bool) or not isinstance(warm_start_points, int)
+                                              or warm_start_points < 1):
+            raise ConfigError(f"model.warm_start_points: must be a positive int or null; got {warm_start_points!r}")
         self.save_hyperparameters()
         self.automatic_optimization = variational_distribution == "cholesky"
         self.num_data: int | None = None  # training points N (the ELBO's num_data is N n)
@@ -93,6 +103,9 @@ class VariationalPHSLightningModule(PHSLightningModule):
         with torch.no_grad():
             y = data.dx - model.structure.input_term(data.x, data.u)
         initialize_from_data(model.covar_module, model.likelihood, data.x, y)
+        if hp.warm_start_points is not None:
+            noise = data.regression_noise if hp.derivative_noise else None
+            collapsed_warm_start(model, data.x, y, noise, hp.warm_start_points, seed=hp.inducing_seed)
         return model
 
     def checkpoint_payload(self) -> dict[str, Any]:

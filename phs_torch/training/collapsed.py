@@ -131,3 +131,23 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset, *, max_ite
         final = -float(collapsed_bound(model, x, y, noise, chunk))
     model.eval()
     return FitResult(loss=final, losses=losses, evaluations=len(losses), seconds=time.perf_counter() - start)
+
+
+def collapsed_warm_start(model: VariationalPHSModel, x: Tensor, y: Tensor, noise: Tensor | None,
+                         num_points: int, *, seed: int = 0, max_iter: int = 100) -> FitResult:
+    """Start for minibatch ELBO training: :func:`fit_collapsed` on a random subset of ``num_points``
+    rows of ``x, y, noise (N, n)`` (``torch.Generator`` seeded with ``seed``, so every DDP rank draws
+    the same subset), then q(v) at its optimum for all N rows.
+
+    Minibatch ELBO steps alone converge slowly from a poor start: the magnet case's signal variance
+    must move by two orders of magnitude from its data-based initial value.
+    """
+    if isinstance(num_points, bool) or not isinstance(num_points, int) or num_points < 1:
+        raise ValueError(f"`num_points` must be a positive int; got {num_points!r}")
+    noise = torch.zeros_like(y) if noise is None else noise
+    was_training = model.training
+    idx = torch.randperm(x.shape[0], generator=torch.Generator().manual_seed(seed))[:num_points].to(x.device)
+    result = fit_collapsed(model, TensorDataset(x[idx], y[idx], noise[idx]), max_iter=max_iter)
+    set_optimal_variational_distribution(model, x, y, noise)
+    model.train(was_training)  # fit_collapsed leaves it in eval mode; a caller's Trainer may not reset it
+    return result

@@ -17,11 +17,11 @@ from typing import Literal
 import gpytorch
 import torch
 from torch import Tensor
-from torch.utils.data import DataLoader, Dataset, TensorDataset
+from torch.utils.data import DataLoader, Dataset
 
 from ..likelihoods import KnownNoiseGaussianLikelihood
 from ..models.variational import VariationalPHSModel
-from .collapsed import fit_collapsed, set_optimal_variational_distribution
+from .collapsed import collapsed_warm_start
 
 __all__ = ["VariationalFitResult", "fit_variational", "variational_elbo_loss"]
 
@@ -97,10 +97,7 @@ def fit_variational(
     mll = gpytorch.mlls.VariationalELBO(model.likelihood, model, num_data=num_outputs)
     if warm_start_points is not None:
         x_all, y_all, noise_all = dataset.tensors  # type: ignore[attr-defined]
-        gen = torch.Generator().manual_seed(seed)
-        idx = torch.randperm(num_points, generator=gen)[:warm_start_points].to(x_all.device)
-        fit_collapsed(model, TensorDataset(x_all[idx], y_all[idx], noise_all[idx]), max_iter=100)
-        set_optimal_variational_distribution(model, x_all, y_all, noise_all)
+        collapsed_warm_start(model, x_all, y_all, noise_all, warm_start_points, seed=seed)
     if schedule not in ("cosine", "constant"):
         raise ValueError(f"`schedule` must be 'cosine' or 'constant'; got {schedule!r}")
     full_batch = batch_size >= num_points
