@@ -38,6 +38,12 @@ __all__ = [
 MaskLike = bool | Sequence[bool] | Tensor
 
 
+def _check_dimension(n: Any) -> int:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"`n` must be a positive int (the state dimension); got {n!r}")
+    return n
+
+
 def _mask(learnable: MaskLike, size: int, name: str) -> Tensor:
     mask = torch.as_tensor(learnable, dtype=torch.bool)
     if mask.dim() == 0:
@@ -104,9 +110,7 @@ class SkewSymmetricMatrix(gpytorch.Module):
 
     def __init__(self, n: int, values: Any = None, learnable: MaskLike = False, dtype: torch.dtype = DEFAULT_DTYPE):
         super().__init__()
-        if n < 1:
-            raise ValueError(f"`n` must be a positive state dimension; got {n}")
-        self.n = n
+        self.n = _check_dimension(n)
         num = n * (n - 1) // 2
         if values is None:
             upper = torch.zeros(num, dtype=dtype)
@@ -155,7 +159,7 @@ class DiagonalDissipation(gpytorch.Module):
         dtype: torch.dtype = DEFAULT_DTYPE,
     ):
         super().__init__()
-        self.n = n
+        self.n = _check_dimension(n)
         diag = torch.zeros(n, dtype=dtype) if values is None else as_tensor(values, "R values", dtype=dtype)
         if diag.shape != (n,):
             raise ValueError(f"`values` of a diagonal R must have shape ({n},); got {tuple(diag.shape)}")
@@ -180,7 +184,7 @@ class FactorDissipation(gpytorch.Module):
 
     def __init__(self, n: int, value: Any = None, dtype: torch.dtype = DEFAULT_DTYPE):
         super().__init__()
-        self.n = n
+        self.n = _check_dimension(n)
         R0 = 0.1 * torch.eye(n, dtype=dtype) if value is None else as_tensor(value, "R", dtype=dtype)
         if R0.shape != (n, n):
             raise ValueError(f"`value` of R must have shape ({n}, {n}); got {tuple(R0.shape)}")
@@ -220,7 +224,7 @@ class InputMatrix(nn.Module):
 
     def __init__(self, G: Any, n: int, dtype: torch.dtype = DEFAULT_DTYPE):
         super().__init__()
-        self.n = n
+        self.n = _check_dimension(n)
         self.fn: Callable[[Tensor], Tensor] | None = None
         if callable(G) and not isinstance(G, Tensor):
             self.fn = G
@@ -304,9 +308,7 @@ class PHSStructure(gpytorch.Module):
         dtype: torch.dtype = DEFAULT_DTYPE,
     ):
         super().__init__()
-        if not isinstance(n, int) or n < 1:
-            raise ValueError(f"`n` must be a positive int (the state dimension); got {n!r}")
-        self.n = n
+        self.n = _check_dimension(n)
         self.J = _as_module(J, "J", n, dtype)
         self.R = _as_module(R, "R", n, dtype)
         self.G = None if G is None else InputMatrix(G, n, dtype)

@@ -125,6 +125,10 @@ def test_bad_entries_are_refused():
         DiagonalDissipation(2, [0.0, 0.1], learnable=[True, False, True])
     with pytest.raises(ValueError, match="n"):
         PHSStructure(0)
+    with pytest.raises(ValueError, match="`n` must be a positive int"):  # e.g. the diagonal given where n goes
+        DiagonalDissipation(torch.tensor([0.0, 0.1]))
+    with pytest.raises(ValueError, match="`n` must be a positive int"):
+        SkewSymmetricMatrix(2.0)
     s = PHSStructure(2, G=[[0.0], [1.0]])
     with pytest.raises(ValueError, match="input `u`"):
         s.input_term(torch.zeros(3, 2, dtype=DT), torch.zeros(3, 2, dtype=DT))

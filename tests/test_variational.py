@@ -263,3 +263,39 @@ def test_sample_paths_from_q_match_the_variational_posterior(small_data):
     R = model.structure.dissipation().detach()
     g = small.gradient(xs)
     torch.testing.assert_close(small.power_balance(xs), -torch.einsum("sbi,ij,sbj->sb", g, R, g), rtol=0, atol=1e-12)
+
+
+def test_four_states_two_inputs_recover_the_damping():
+    """n = 4, m = 2 (two coupled mass-spring-dampers, 4 x 101 points, std 0.05 noise): the sparse model
+    (M = 96, collapsed warm start, then minibatch epochs) learns d = (0.1, 0.2) and predicts dx/dt.
+    Measured: d = (0.1016, 0.2008); dx/dt RMSE 0.043 at held-out states (std of dx/dt 0.86)."""
+    from phs_torch.lightning.cases import coupled_msd, coupled_msd_data
+    from phs_torch.models.initialization import initialize_from_data
+
+    arrays = coupled_msd_data()
+    t, x, u, k = (torch.as_tensor(arrays[key]) for key in ("t", "x", "u", "trajectory"))
+    parts = [k == j for j in range(int(k.max()) + 1)]
+    prepared = prepare_data([t[p] for p in parts], [x[p] for p in parts], u=[u[p] for p in parts])
+    true = coupled_msd()
+    eye, zero = torch.eye(2, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64)
+    s = PHSStructure(4, J=true.structure.skew(),
+                     R=DiagonalDissipation(4, [0.0, 0.0, 1.0, 1.0], learnable=[False, False, True, True]),
+                     G=torch.cat([zero, eye], 0))
+    model = VariationalPHSModel(select_inducing_points(prepared.x, 96), s)
+    dataset = as_dataset(prepared, s)
+    initialize_from_data(model.covar_module, model.likelihood, prepared.x, dataset.tensors[1])
+    fit_variational(model, dataset, epochs=3, batch_size=100, lr=0.003, natural_lr=0.02, warm_start_points=404)
+    d = s.dissipation().diagonal().detach()
+    assert d[:2].tolist() == [0.0, 0.0]
+    assert float(d[2]) == pytest.approx(0.1, rel=0.1), d
+    assert float(d[3]) == pytest.approx(0.2, rel=0.1), d
+    # held-out states: the mean vector field against the true one
+    model.eval()
+    gen = torch.Generator().manual_seed(5)
+    x_test = prepared.x[torch.randperm(prepared.num_points, generator=gen)[:50]] + 0.05 * torch.randn(50, 4, generator=gen, dtype=torch.float64)
+    u_test = torch.zeros(50, 2, dtype=torch.float64)
+    with torch.no_grad():
+        f = model.predict_derivative(x_test, u_test)
+        f_true = true.derivative(x_test, u_test)
+    err = float((f - f_true).pow(2).mean().sqrt())
+    assert err < 0.1 * float(f_true.std()), (err, float(f_true.std()))
