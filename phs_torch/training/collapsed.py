@@ -29,7 +29,7 @@ from torch.utils.data import TensorDataset
 from ..models.variational import VariationalPHSModel
 from .exact import FitResult
 
-__all__ = ["collapsed_bound", "fit_collapsed", "set_optimal_variational_distribution"]
+__all__ = ["collapsed_bound", "collapsed_warm_start", "fit_collapsed", "set_optimal_variational_distribution"]
 
 #: data points per chunk when accumulating the bound (bounds the graph to chunk x M per chunk)
 CHUNK = 4096
