@@ -299,3 +299,44 @@ def test_four_states_two_inputs_recover_the_damping():
         f_true = true.derivative(x_test, u_test)
     err = float((f - f_true).pow(2).mean().sqrt())
     assert err < 0.1 * float(f_true.std()), (err, float(f_true.std()))
+
+
+def test_collapsed_multi_start_escapes_the_zero_damping_optimum():
+    """M = 64 on a random 250 of the paper's 501 points: from r = 1 the collapsed fit ends at r ~ 0
+    (measured 1e-109, bound 0.015 per output below the other optimum); a second start from r = 0.1
+    finds r = 0.095, and the multi-start fit keeps it whatever the order."""
+    from phs_torch.models.initialization import initialize_from_data
+    from phs_torch.training import fit_collapsed
+
+    data = magnet_training_data(seed=0)
+    prepared = prepare_data(data.t, data.x, u=data.u)
+    sub = prepared.subset(torch.randperm(501, generator=torch.Generator().manual_seed(0))[:250])
+
+    def fresh():
+        s = structure(r=1.0, learn=True)
+        model = VariationalPHSModel(select_inducing_points(sub.x, 64, seed=0), s, learn_inducing_locations=False)
+        dataset = as_dataset(sub, s)
+        initialize_from_data(model.covar_module, model.likelihood, sub.x, dataset.tensors[1])
+        return model, dataset
+
+    def keep(model):
+        pass
+
+    def small_damping(model):
+        model.structure.R.entries.learned = 0.1
+
+    single = {}
+    for start in (keep, small_damping):
+        model, dataset = fresh()
+        start(model)
+        result = fit_collapsed(model, dataset)
+        single[start.__name__] = (result.loss, float(model.structure.dissipation()[1, 1]))
+    assert single["keep"][1] < 1e-3
+    assert single["small_damping"][1] == pytest.approx(0.1, rel=0.1)
+    assert single["small_damping"][0] < single["keep"][0] - 0.005
+    for starts in ([keep, small_damping], [small_damping, keep]):
+        model, dataset = fresh()
+        result = fit_collapsed(model, dataset, starts=starts)
+        assert not model.training
+        assert result.loss == pytest.approx(single["small_damping"][0], abs=1e-10)
+        assert float(model.structure.dissipation()[1, 1]) == pytest.approx(single["small_damping"][1], rel=1e-8)

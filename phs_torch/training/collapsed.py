@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 
 import torch
 from gpytorch.distributions import MultivariateNormal
@@ -28,6 +29,7 @@ from torch.utils.data import TensorDataset
 
 from ..models.variational import VariationalPHSModel
 from .exact import FitResult
+from .multistart import best_of_starts
 
 __all__ = ["collapsed_bound", "collapsed_warm_start", "fit_collapsed", "set_optimal_variational_distribution"]
 
@@ -99,13 +101,24 @@ def set_optimal_variational_distribution(model: VariationalPHSModel, x: Tensor, 
 
 
 def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset, *, max_iter: int = 200,
-                  tolerance: float = 1e-9, chunk: int = CHUNK) -> FitResult:
+                  tolerance: float = 1e-9, chunk: int = CHUNK,
+                  starts: Sequence[Callable[[VariationalPHSModel], None]] | None = None) -> FitResult:
     """Maximise the collapsed bound over kernel hyperparameters, J/R entries, noise and Z with
     L-BFGS (full data, deterministic), then set q(v) to its optimum.
 
     Args:
         dataset: rows ``(x, y, noise)`` as from :func:`phs_torch.data.as_dataset`.
+        starts: several initialisations (multi-start, as in :func:`~phs_torch.fit_exact`): each
+            callable sets initial values on the model as it was at the call; the start with the
+            highest final bound is kept. Default: one start from the current values.
+
+    Returns:
+        :class:`FitResult` with ``loss`` the negative final bound per output; the model is left in
+        eval mode.
     """
+    if starts:
+        return best_of_starts(model, starts, lambda m: fit_collapsed(m, dataset, max_iter=max_iter,
+                                                                     tolerance=tolerance, chunk=chunk))
     x, y, noise = dataset.tensors
     q_params = {id(p) for p in model.variational_distribution_parameters()}
     params = [p for p in model.parameters() if p.requires_grad and id(p) not in q_params]
@@ -134,10 +147,11 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset, *, max_ite
 
 
 def collapsed_warm_start(model: VariationalPHSModel, x: Tensor, y: Tensor, noise: Tensor | None,
-                         num_points: int, *, seed: int = 0, max_iter: int = 100) -> FitResult:
+                         num_points: int, *, seed: int = 0, max_iter: int = 100,
+                         starts: Sequence[Callable[[VariationalPHSModel], None]] | None = None) -> FitResult:
     """Start for minibatch ELBO training: :func:`fit_collapsed` on a random subset of ``num_points``
     rows of ``x, y, noise (N, n)`` (``torch.Generator`` seeded with ``seed``, so every DDP rank draws
-    the same subset), then q(v) at its optimum for all N rows.
+    the same subset; ``starts`` as in :func:`fit_collapsed`), then q(v) at its optimum for all N rows.
 
     Minibatch ELBO steps alone converge slowly from a poor start: the magnet case's signal variance
     must move by two orders of magnitude from its data-based initial value.
@@ -147,7 +161,7 @@ def collapsed_warm_start(model: VariationalPHSModel, x: Tensor, y: Tensor, noise
     noise = torch.zeros_like(y) if noise is None else noise
     was_training = model.training
     idx = torch.randperm(x.shape[0], generator=torch.Generator().manual_seed(seed))[:num_points].to(x.device)
-    result = fit_collapsed(model, TensorDataset(x[idx], y[idx], noise[idx]), max_iter=max_iter)
+    result = fit_collapsed(model, TensorDataset(x[idx], y[idx], noise[idx]), max_iter=max_iter, starts=starts)
     set_optimal_variational_distribution(model, x, y, noise)
     model.train(was_training)  # fit_collapsed leaves it in eval mode; a caller's Trainer may not reset it
     return result

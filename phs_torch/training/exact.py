@@ -12,7 +12,6 @@ the closure are reusable as one optimisation step (e.g. inside a Lightning modul
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -21,11 +20,12 @@ from typing import Literal
 
 import gpytorch
 import torch
-from linear_operator.utils.errors import NanError, NotPSDError
+from linear_operator.utils.errors import NanError
 from torch import Tensor
 
 from ..models.exact import ExactPHSModel
 from ..settings import exact_computations
+from .multistart import best_of_starts
 
 __all__ = ["FitResult", "exact_mll_loss", "fit_exact"]
 
@@ -72,22 +72,8 @@ def fit_exact(
         :class:`FitResult` of the best start. The model is left in eval mode.
     """
     if starts:
-        initial = copy.deepcopy(model.state_dict())
-        best: tuple[FitResult, dict] | None = None
-        for start in starts:
-            model.load_state_dict(initial)
-            start(model)
-            try:
-                result = fit_exact(model, optimizer=optimizer, max_iter=max_iter, lr=lr, tolerance=tolerance)
-            except (FloatingPointError, NotPSDError):
-                continue  # a start that breaks down numerically is skipped
-            if best is None or result.loss < best[0].loss:
-                best = (result, copy.deepcopy(model.state_dict()))
-        if best is None:
-            raise FloatingPointError("every start of the marginal-likelihood fit broke down numerically")
-        model.load_state_dict(best[1])
-        model.eval()
-        return best[0]
+        return best_of_starts(model, starts, lambda m: fit_exact(m, optimizer=optimizer, max_iter=max_iter, lr=lr,
+                                                                 tolerance=tolerance))
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
