@@ -16,6 +16,8 @@ J and R may also be any ``nn.Module`` mapping states ``(..., n)`` to matrices ``
 
 from __future__ import annotations
 
+import operator
+
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -39,9 +41,13 @@ MaskLike = bool | Sequence[bool] | Tensor
 
 
 def _check_dimension(n: Any) -> int:
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+    try:
+        dim = operator.index(n)  # ints and integer scalars such as numpy.int64; not floats or tensors of floats
+    except TypeError:
+        dim = None
+    if isinstance(n, bool) or dim is None or dim < 1:
         raise ValueError(f"`n` must be a positive int (the state dimension); got {n!r}")
-    return n
+    return int(dim)
 
 
 def _mask(learnable: MaskLike, size: int, name: str) -> Tensor:

@@ -179,6 +179,34 @@ def test_variational_warm_start_sets_the_optimal_q_for_all_data(tmp_path):
         VariationalPHSLightningModule(MAGNET, warm_start_points=0)
 
 
+def test_variational_warm_start_runs_once_and_never_on_a_restore(tmp_path, monkeypatch):
+    import phs_torch.lightning.variational as variational_module
+
+    calls = []
+    original = variational_module.collapsed_warm_start
+
+    def counted(*args, **kwargs):
+        calls.append(args[4])
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(variational_module, "collapsed_warm_start", counted)
+    dm = PHSDataModule(source="magnet", source_options=SOURCE, batch_size=27)
+    options = dict(num_inducing=16, variational_distribution="natural", warm_start_points=40)
+    module = VariationalPHSLightningModule(MAGNET, **options)
+    t = trainer(tmp_path, max_epochs=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t.fit(module, datamodule=dm)
+        assert calls == [40]  # before the first epoch, in the Trainer's setup
+        ckpt = tmp_path / "warm.ckpt"
+        t.save_checkpoint(ckpt)
+        resumed = VariationalPHSLightningModule(MAGNET, **options)
+        trainer(tmp_path, max_epochs=2).fit(resumed, datamodule=dm, ckpt_path=ckpt)
+        trainer(tmp_path).validate(VariationalPHSLightningModule(MAGNET, **options), datamodule=dm, ckpt_path=ckpt)
+    assert calls == [40]  # resuming and validating a checkpoint do not fit again
+    assert torch.isfinite(torch.tensor(float(resumed.model.structure.dissipation()[1, 1])))
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_training_and_checkpoint_round_trip(tmp_path, datamodule):
     module = ExactPHSLightningModule(MAGNET)

@@ -28,8 +28,9 @@ def _config(tmp: Path, name: str) -> Path:
                     "init_args": {"dirpath": str(tmp / name), "filename": "model", "enable_version_counter": False}}],
         logger=False, enable_progress_bar=False, enable_model_summary=False, max_epochs=15,
     )
-    # a cold start and larger steps, so that the minibatch steps (what DDP distributes) move the model far
-    cfg["model"]["init_args"].update(num_inducing=16, warm_start_points=None, lr=0.03, natural_lr=0.2)
+    # the config's warm start (every rank on the same subset), then larger steps, so that the
+    # minibatch steps (what DDP distributes) move the model far from it
+    cfg["model"]["init_args"].update(num_inducing=16, warm_start_points=40, lr=0.03, natural_lr=0.2)
     cfg["data"].update(source_options={"num_points": N, "t_end": 12.0}, shuffle=False)
     path = tmp / f"{name}.yaml"
     path.write_text(yaml.safe_dump(cfg))

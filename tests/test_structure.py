@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
@@ -129,6 +130,7 @@ def test_bad_entries_are_refused():
         DiagonalDissipation(torch.tensor([0.0, 0.1]))
     with pytest.raises(ValueError, match="`n` must be a positive int"):
         SkewSymmetricMatrix(2.0)
+    assert SkewSymmetricMatrix(np.int64(2), [1.0]).n == 2  # integer scalars are fine
     s = PHSStructure(2, G=[[0.0], [1.0]])
     with pytest.raises(ValueError, match="input `u`"):
         s.input_term(torch.zeros(3, 2, dtype=DT), torch.zeros(3, 2, dtype=DT))

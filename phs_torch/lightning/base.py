@@ -87,11 +87,16 @@ class PHSLightningModule(pl.LightningModule):
         self.structure_spec = validate_structure_spec(structure)
         build_structure(self.structure_spec)  # fail fast: every field is checked here
         self.model: nn.Module | None = None
+        self._pending_initial_fit: PHSData | None = None  # see setup / on_fit_start
 
     # ------------------------------------------------------------------ subclass API
     def build_model(self, data: PHSData) -> nn.Module:
         """A new, untrained model on ``data`` (float64)."""
         raise NotImplementedError
+
+    def initial_fit(self, data: PHSData) -> None:
+        """Fitting done once on a newly built model before minibatch training (default: none).
+        Skipped when the Trainer restores a checkpoint instead."""
 
     def checkpoint_payload(self) -> dict[str, Any]:
         """Extra tensors the checkpoint needs to rebuild the model before ``load_state_dict``."""
@@ -107,7 +112,12 @@ class PHSLightningModule(pl.LightningModule):
         return build_structure(self.structure_spec)
 
     def attach(self, data: PHSData) -> "PHSLightningModule":
-        """Build the model on ``data`` (outside a Trainer, or before ``trainer.fit``)."""
+        """Build the model on ``data`` and run :meth:`initial_fit` (outside a Trainer, or before ``trainer.fit``)."""
+        self._build(data)
+        self.initial_fit(data)
+        return self
+
+    def _build(self, data: PHSData) -> None:
         if not isinstance(data, PHSData):
             raise TypeError(f"`data` must be a PHSData (from phs_torch.prepare_data); got {type(data).__name__}")
         n = self.structure_spec["n"]
@@ -118,7 +128,6 @@ class PHSLightningModule(pl.LightningModule):
         if m and G is None:
             raise ConfigError(f"structure.G: missing, but the data have an input `u` with {m} column(s)")
         self.model = self.build_model(data)
-        return self
 
     def setup(self, stage: str) -> None:
         if self.model is not None:
@@ -130,7 +139,15 @@ class PHSLightningModule(pl.LightningModule):
                 f"{type(self).__name__} builds its model from a PHSDataModule's `train_data`; pass "
                 "`datamodule=PHSDataModule(...)` to the Trainer, call `attach(data)` first, or load a checkpoint"
             )
-        self.attach(data)
+        # Lightning calls setup before it restores a checkpoint (ckpt_path=...): build the skeleton
+        # here and leave the initial fit to on_fit_start, which a restore cancels.
+        self._build(data)
+        self._pending_initial_fit = data
+
+    def on_fit_start(self) -> None:
+        data, self._pending_initial_fit = self._pending_initial_fit, None
+        if data is not None:
+            self.initial_fit(data)
 
     def _require_model(self) -> nn.Module:
         if self.model is None:
@@ -158,6 +175,7 @@ class PHSLightningModule(pl.LightningModule):
             raise ValueError(f"this checkpoint has no `{CHECKPOINT_KEY}` entry: it was not written by a PHSLightningModule")
         if payload.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"unsupported {CHECKPOINT_KEY} checkpoint format {payload.get('format')!r} (expected {CHECKPOINT_FORMAT})")
+        self._pending_initial_fit = None  # the checkpoint's state replaces any initial fit
         self.restore_model(payload)
 
     # ------------------------------------------------------------------ shared prediction interface

@@ -49,11 +49,13 @@ class VariationalPHSLightningModule(PHSLightningModule):
         learn_inducing_locations: whether the inducing points move.
         derivative_noise: pass the derivative estimator's variances as known noise per output.
         inducing_seed: seed of the k-means initialisation (and of the warm start's subset).
-        warm_start_points: if given, the model is built with hyperparameters, J/R entries and Z
-            fitted by L-BFGS on the collapsed bound of a random subset of this many points and q(v)
-            at its optimum for all data (:func:`phs_torch.training.collapsed_warm_start`); the
-            minibatch epochs then refine. Without it, Adam must move the signal variance far from
-            its data-based start and converges slowly.
+        warm_start_points: if given, before the first epoch (or in :meth:`attach`) the
+            hyperparameters, J/R entries and Z are fitted by L-BFGS on the collapsed bound of a
+            random subset of this many points and q(v) is set to its optimum for all data
+            (:func:`phs_torch.training.collapsed_warm_start`); the minibatch epochs then refine.
+            Without it, Adam must move the signal variance far from its data-based start and
+            converges slowly. Not run when the Trainer restores a checkpoint (``ckpt_path``). Under
+            DDP every rank runs it on the same subset (deterministic).
     """
 
     model: VariationalPHSModel | None
@@ -103,10 +105,20 @@ class VariationalPHSLightningModule(PHSLightningModule):
         with torch.no_grad():
             y = data.dx - model.structure.input_term(data.x, data.u)
         initialize_from_data(model.covar_module, model.likelihood, data.x, y)
-        if hp.warm_start_points is not None:
-            noise = data.regression_noise if hp.derivative_noise else None
-            collapsed_warm_start(model, data.x, y, noise, hp.warm_start_points, seed=hp.inducing_seed)
         return model
+
+    def initial_fit(self, data: PHSData) -> None:
+        """The collapsed warm start (``warm_start_points``), on the model's device."""
+        hp = self.hparams
+        if hp.warm_start_points is None:
+            return
+        model = self._require_model()
+        ref = next(model.parameters())
+        x, u = data.x.to(ref), None if data.u is None else data.u.to(ref)
+        with torch.no_grad():
+            y = data.dx.to(ref) - model.structure.input_term(x, u)
+        noise = data.regression_noise.to(ref) if hp.derivative_noise else None
+        collapsed_warm_start(model, x, y, noise, hp.warm_start_points, seed=hp.inducing_seed)
 
     def checkpoint_payload(self) -> dict[str, Any]:
         model = self._require_model()

@@ -149,9 +149,10 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset, *, max_ite
 def collapsed_warm_start(model: VariationalPHSModel, x: Tensor, y: Tensor, noise: Tensor | None,
                          num_points: int, *, seed: int = 0, max_iter: int = 100,
                          starts: Sequence[Callable[[VariationalPHSModel], None]] | None = None) -> FitResult:
-    """Start for minibatch ELBO training: :func:`fit_collapsed` on a random subset of ``num_points``
-    rows of ``x, y, noise (N, n)`` (``torch.Generator`` seeded with ``seed``, so every DDP rank draws
-    the same subset; ``starts`` as in :func:`fit_collapsed`), then q(v) at its optimum for all N rows.
+    """Start for minibatch ELBO training: :func:`fit_collapsed` on a random subset of
+    ``min(num_points, N)`` rows of ``x, y, noise (N, n)`` (drawn by a ``torch.Generator`` seeded with
+    ``seed``, so every DDP rank draws the same subset; ``starts`` as in :func:`fit_collapsed`), then
+    q(v) at its optimum for all N rows.
 
     Minibatch ELBO steps alone converge slowly from a poor start: the magnet case's signal variance
     must move by two orders of magnitude from its data-based initial value.

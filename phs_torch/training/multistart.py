@@ -1,7 +1,7 @@
 """Multi-start optimisation: fit from several initialisations and keep the best.
 
 Type-II maximum likelihood for GP-PHS models has local optima; the best-known one is r = 0, where
-the dissipation is explained away as noise (``../shared/DESIGN.md``). Starting from several
+the dissipation is explained away as noise. Starting from several
 values of the J/R entries and the signal variance, and keeping the lowest final loss, is the usual
 remedy. Neither gpytorch nor torch.optim offers this; it is a few lines around any fit function.
 """
@@ -9,12 +9,13 @@ remedy. Neither gpytorch nor torch.optim offers this; it is a few lines around a
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Callable, Sequence
 from typing import Protocol, TypeVar
 
 import torch
 from linear_operator.utils.errors import NotPSDError
-from torch import nn
+from torch import Tensor, nn
 
 __all__ = ["best_of_starts"]
 
@@ -33,11 +34,12 @@ def best_of_starts(model: ModelT, starts: Sequence[Callable[[ModelT], None]],
 
     Every start begins from the model as it was when this was called; ``start(model)`` then sets its
     values. A start whose fit breaks down numerically (``FloatingPointError``, ``NotPSDError``,
-    ``torch.linalg.LinAlgError``) is skipped. Returns the best start's result; the model is left in
-    eval mode.
+    ``torch.linalg.LinAlgError``, or a non-finite final loss) is skipped. Returns the best start's
+    result; the model is left in eval mode. If every start breaks down, the model is restored to its
+    initial values and ``FloatingPointError`` is raised.
     """
     initial = copy.deepcopy(model.state_dict())
-    best = None
+    best: tuple[ResultT, dict[str, Tensor]] | None = None
     for start in starts:
         model.load_state_dict(initial)
         start(model)
@@ -45,9 +47,12 @@ def best_of_starts(model: ModelT, starts: Sequence[Callable[[ModelT], None]],
             result = fit(model)
         except (FloatingPointError, NotPSDError, torch.linalg.LinAlgError):
             continue
+        if not math.isfinite(result.loss):
+            continue
         if best is None or result.loss < best[0].loss:
             best = (result, copy.deepcopy(model.state_dict()))
     if best is None:
+        model.load_state_dict(initial)
         raise FloatingPointError("every start of the fit broke down numerically")
     model.load_state_dict(best[1])
     model.eval()
