@@ -584,5 +584,9 @@ def test_fit_breakdown_is_a_clear_error():
         with torch.no_grad():
             model.covar_module.base_kernel.base_kernel.raw_lengthscale.fill_(float("nan"))
 
+    fresh = ExactPHSModel(X, dX, magnet_structure())
+    initial = {k: v.clone() for k, v in fresh.state_dict().items()}
     with pytest.raises(FloatingPointError, match="every start"):
-        quiet_fit(ExactPHSModel(X, dX, magnet_structure()), starts=[nan_lengthscale, nan_lengthscale])
+        quiet_fit(fresh, starts=[nan_lengthscale, nan_lengthscale])
+    for key, value in fresh.state_dict().items():  # left as it was, not at a broken start
+        assert torch.equal(value, initial[key]), key
