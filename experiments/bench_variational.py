@@ -54,7 +54,7 @@ def run_one(N: int, epochs: int, threads: int) -> dict[str, float]:
     first = estimate_derivatives_windowed(ts[0], xs[0])
     t_hyper = time.perf_counter() - start
     start = time.perf_counter()
-    prepared = prepare_data(ts, xs, estimator=lambda tt, xx, **_: estimate_derivatives_windowed(
+    prepared = prepare_data(ts, xs, estimator=lambda tt, xx: estimate_derivatives_windowed(
         tt, xx, hyperparameters=first.hyperparameters * K))
     t_windows = time.perf_counter() - start
 

@@ -92,6 +92,13 @@ def sample_inputs(u: Any, t: Tensor, name: str = "u") -> Tensor | None:
     return check_finite(out, name)
 
 
+def is_noise_scale(value: Any) -> bool:
+    """Whether ``value`` is a valid ``noise_scale``: ``"auto"`` or a positive number (not a bool)."""
+    if value == "auto":
+        return True
+    return not isinstance(value, bool) and isinstance(value, (int, float)) and value > 0
+
+
 def prepare_data(
     t: Any,
     x: Any,
@@ -122,11 +129,11 @@ def prepare_data(
     """
     if states not in ("smoothed", "observed"):
         raise ValueError(f"`states` must be 'smoothed' or 'observed'; got {states!r}")
-    if noise_scale != "auto" and (isinstance(noise_scale, bool) or not isinstance(noise_scale, (int, float))
-                                  or not noise_scale > 0):
+    if not is_noise_scale(noise_scale):
         raise ValueError(f"`noise_scale` must be 'auto' or a positive number; got {noise_scale!r}")
     if dx is None:
-        est = estimator(t, x, return_covariance=return_covariance)
+        # only estimators that can return the covariance need to accept the keyword
+        est = estimator(t, x, return_covariance=True) if return_covariance else estimator(t, x)
     else:
         est = measured_derivatives(t, x, dx, dx_var)
     xs = est.x_smooth if states == "smoothed" else est.x

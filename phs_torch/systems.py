@@ -18,6 +18,7 @@ import torch
 from torch import Tensor, nn
 
 from ._validation import DEFAULT_DTYPE, as_tensor
+from .data import sample_inputs
 from .rollout import InputSignal, PHSVectorField, rollout
 from .structure import PHSStructure
 
@@ -130,9 +131,7 @@ def simulate(
     """Simulate ``system`` from ``x0 (n,)`` on ``t (T,)`` and add i.i.d. Gaussian state noise."""
     t = as_tensor(t, "t", dtype=DEFAULT_DTYPE)
     x_true = system.simulate(x0, t, u)
-    u_val = None
-    if u is not None:
-        u_val = torch.stack([torch.as_tensor(u(ti), dtype=DEFAULT_DTYPE).reshape(-1) for ti in t])
+    u_val = sample_inputs(u, t)
     dx_true = system.derivative(x_true, u_val)
     gen = torch.Generator().manual_seed(seed) if seed is not None else None
     x = x_true + noise_std * torch.randn(x_true.shape, generator=gen, dtype=DEFAULT_DTYPE)

@@ -20,7 +20,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
 from ..config import ConfigError
-from ..data import PHSData, prepare_data
+from ..data import PHSData, is_noise_scale, prepare_data
 from .cases import get_case
 from .trajectory_file import TrajectorySet, read_trajectory_file, trajectory_set
 
@@ -94,8 +94,7 @@ class PHSDataModule(pl.LightningDataModule):
             raise ConfigError(f"data.states: must be 'smoothed' or 'observed'; got {states!r}")
         if derivatives not in ("auto", "estimate", "measured"):
             raise ConfigError(f"data.derivatives: must be 'auto', 'estimate' or 'measured'; got {derivatives!r}")
-        if noise_scale != "auto" and (isinstance(noise_scale, bool) or not isinstance(noise_scale, (int, float))
-                                      or not noise_scale > 0):
+        if not is_noise_scale(noise_scale):
             raise ConfigError(f"data.noise_scale: must be 'auto' or a positive number; got {noise_scale!r}")
         if batch_size is not None and (isinstance(batch_size, bool) or batch_size < 1):
             raise ConfigError(f"data.batch_size: must be a positive int or null (full batch); got {batch_size!r}")
