@@ -355,9 +355,12 @@ class PHSStructure(gpytorch.Module):
         return self.G(x)
 
     def input_term(self, x: Tensor, u: Tensor | None) -> Tensor:
-        """G(x) u for x ``(..., n)`` and u ``(..., m)`` (broadcast); zeros when u or G is None."""
-        if u is None or self.G is None:
+        """G(x) u for x ``(..., n)`` and u ``(..., m)`` (broadcast); zeros when u is None. An input
+        given to a structure without G is refused (it would otherwise be ignored)."""
+        if u is None:
             return torch.zeros_like(x)
+        if self.G is None:
+            raise ValueError("an input `u` was given but the structure has no input matrix G (it was built with G=None)")
         u = torch.as_tensor(u, dtype=x.dtype, device=x.device)
         if u.dim() == 0:
             u = u.reshape(1)

@@ -134,6 +134,8 @@ def test_bad_entries_are_refused():
     s = PHSStructure(2, G=[[0.0], [1.0]])
     with pytest.raises(ValueError, match="input `u`"):
         s.input_term(torch.zeros(3, 2, dtype=DT), torch.zeros(3, 2, dtype=DT))
+    with pytest.raises(ValueError, match="no input matrix G"):  # refused, not silently ignored
+        PHSStructure(2).input_term(torch.zeros(3, 2, dtype=DT), torch.ones(3, 1, dtype=DT))
 
 
 def test_structure_moves_with_to():
