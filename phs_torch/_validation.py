@@ -38,6 +38,13 @@ def as_tensor(
     return out.to(dtype=dtype, device=device)
 
 
+def check_int(value: Any, name: str, minimum: int = 1) -> int:
+    """``value`` if it is an int (not a bool) >= ``minimum``, else a ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"`{name}` must be an integer >= {minimum}; got {value!r}")
+    return value
+
+
 def check_finite(x: Tensor, name: str) -> Tensor:
     """Refuse NaN or infinite entries, saying how many and where the first one is."""
     bad = ~torch.isfinite(x)

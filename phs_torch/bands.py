@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from ._validation import as_tensor, check_finite, check_times
-from .derivatives import DerivativeEstimate, smoothing_autocorrelation_time  # noqa: F401  (re-exported)
+from .derivatives import smoothing_autocorrelation_time  # noqa: F401  (re-exported)
 from .rollout import InputSignal, rollout
 from .sampling import GradientMethod, HamiltonianSamples, SampleVectorField
 

@@ -37,7 +37,7 @@ from linear_operator.utils.cholesky import psd_safe_cholesky
 from linear_operator.utils.errors import NanError, NotPSDError
 from torch import Tensor
 
-from ._validation import as_tensor, as_trajectory_list, check_finite, check_states, check_times
+from ._validation import as_tensor, as_trajectory_list, check_finite, check_int, check_states, check_times
 from .settings import exact_computations
 
 __all__ = ["DerivativeEstimate", "estimate_derivatives", "measured_derivatives", "smoothing_autocorrelation_time"]
@@ -278,8 +278,7 @@ def estimate_derivatives(
     from several initial lengthscales (the best MLL per component is kept). Results are mapped back:
     derivatives scale by std_j / T, their variances by (std_j / T)^2.
     """
-    if isinstance(max_iter, bool) or not isinstance(max_iter, int) or max_iter < 1:
-        raise ValueError(f"`max_iter` must be a positive integer; got {max_iter!r}")
+    check_int(max_iter, "max_iter")
     device = _first_device(t, x)
     ts, xs = _trajectories(t, x, dtype, device)
     rows: dict[str, list[Tensor]] = {k: [] for k in ("xs", "xv", "dx", "dv", "traj")}

@@ -50,6 +50,7 @@ import torch
 from linear_operator.utils.cholesky import psd_safe_cholesky
 from torch import Tensor, nn
 
+from ._validation import check_int
 from .kernels.phs_kernel import _to_point_major
 from .rollout import InputSignal, as_input_signal
 from .settings import exact_computations
@@ -112,8 +113,7 @@ def _chunked(fn: Any, x: Tensor, rows: int, dim: int) -> Tensor:
 
 
 def _check_positive_int(value: Any, name: str, even: bool = False) -> int:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"`{name}` must be a positive int; got {value!r}")
+    check_int(value, name)
     if even and value % 2:
         raise ValueError(f"`{name}` must be even (F/2 frequencies with a cos and a sin feature each); got {value}")
     return value

@@ -44,7 +44,7 @@ from gpytorch.kernels import RBFKernel, ScaleKernel
 from linear_operator.utils.cholesky import psd_safe_cholesky
 from torch import Tensor
 
-from ._validation import as_tensor, check_finite
+from ._validation import as_tensor, check_finite, check_int
 from .derivatives import DerivativeEstimate, _first_device, _fit, _trajectories
 from .settings import exact_computations
 
@@ -54,12 +54,6 @@ _HYPER_KEYS = ("lengthscale", "outputscale", "noise", "mean")
 _MIN_WINDOW = 8
 # warn when floor(overlap / 2) is below this many time-GP lengthscales (in median time steps)
 _MIN_HALF_OVERLAP_LENGTHSCALES = 1.5
-
-
-def _positive_int(value: Any, name: str, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"`{name}` must be an integer >= {minimum}; got {value!r}")
-    return value
 
 
 def _window_layout(N: int, window: int, overlap: int) -> tuple[Tensor, Tensor, int]:
@@ -332,14 +326,14 @@ def estimate_derivatives_windowed(
     that segment, in every window; results are mapped back (derivatives scale by std_j / T_P, their
     variances by (std_j / T_P)^2). For N_k <= min(P, W) the result is the exact estimator's.
     """
-    window = _positive_int(window, "window", _MIN_WINDOW)
-    overlap = _positive_int(overlap, "overlap", 0)
+    window = check_int(window, "window", _MIN_WINDOW)
+    overlap = check_int(overlap, "overlap", 0)
     if overlap >= window:
         raise ValueError(f"`overlap` must be smaller than `window` ({window}); got {overlap}")
-    max_iter = _positive_int(max_iter, "max_iter", 1)
-    hyperparameter_points = _positive_int(hyperparameter_points, "hyperparameter_points", 3)
-    hyperparameter_segments = _positive_int(hyperparameter_segments, "hyperparameter_segments", 1)
-    chunk = _positive_int(chunk, "chunk", 1)
+    max_iter = check_int(max_iter, "max_iter", 1)
+    hyperparameter_points = check_int(hyperparameter_points, "hyperparameter_points", 3)
+    hyperparameter_segments = check_int(hyperparameter_segments, "hyperparameter_segments", 1)
+    chunk = check_int(chunk, "chunk", 1)
     device = _first_device(t, x)
     ts, xs = _trajectories(t, x, dtype, device)
     given = None

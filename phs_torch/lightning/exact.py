@@ -15,7 +15,6 @@ saved one predicted.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -29,6 +28,7 @@ from ..config import ConfigError
 from ..data import PHSData
 from ..models.exact import ExactPHSModel
 from ..training import exact_mll_loss
+from ..training.lbfgs import lbfgs
 from .base import PHSLightningModule, evaluation_step
 
 __all__ = ["ExactPHSLightningModule"]
@@ -122,16 +122,7 @@ class ExactPHSLightningModule(PHSLightningModule):
     def configure_optimizers(self) -> torch.optim.Optimizer:
         hp = self.hparams
         params = [p for p in self._require_model().parameters() if p.requires_grad]
-        return torch.optim.LBFGS(
-            params,
-            lr=hp.lr,
-            max_iter=hp.max_iter,
-            max_eval=int(math.ceil(1.25 * hp.max_iter)),
-            tolerance_grad=1e-9,
-            tolerance_change=hp.tolerance,
-            history_size=hp.history_size,
-            line_search_fn="strong_wolfe",
-        )
+        return lbfgs(params, max_iter=hp.max_iter, tolerance=hp.tolerance, lr=hp.lr, history_size=hp.history_size)
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
         model = self._require_model()

@@ -27,8 +27,10 @@ from gpytorch.distributions import MultivariateNormal
 from torch import Tensor
 from torch.utils.data import TensorDataset
 
+from .._validation import check_int
 from ..models.variational import VariationalPHSModel
 from .exact import FitResult
+from .lbfgs import lbfgs
 from .multistart import best_of_starts
 
 __all__ = ["collapsed_bound", "collapsed_warm_start", "fit_collapsed", "set_optimal_variational_distribution"]
@@ -66,12 +68,8 @@ def _statistics(model: VariationalPHSModel, x: Tensor, y: Tensor, noise: Tensor,
     return stats
 
 
-def collapsed_bound(model: VariationalPHSModel, x: Tensor, y: Tensor, noise: Tensor | None = None,
-                    chunk: int = CHUNK) -> Tensor:
-    """The collapsed ELBO per output for states ``x (N, n)``, targets ``y (N, n)``, known noise
-    variances ``noise (N, n)`` (default 0): differentiable in all hyperparameters and Z."""
-    noise = torch.zeros_like(y) if noise is None else noise
-    s = _statistics(model, x, y, noise, chunk)
+def _bound(s: dict[str, Tensor], y: Tensor) -> Tensor:
+    """The collapsed bound per output from :func:`_statistics`."""
     M, P = s["L"].shape[0], y.numel()
     B = torch.eye(M, dtype=y.dtype, device=y.device) + s["AiA"]
     LB = torch.linalg.cholesky(B)
@@ -81,13 +79,10 @@ def collapsed_bound(model: VariationalPHSModel, x: Tensor, y: Tensor, noise: Ten
 
 
 @torch.no_grad()
-def set_optimal_variational_distribution(model: VariationalPHSModel, x: Tensor, y: Tensor,
-                                         noise: Tensor | None = None, chunk: int = CHUNK) -> None:
-    """Set q(v) to the optimum :math:`N(B^{-1} A \\Sigma^{-1} y, B^{-1})` for the current hyperparameters."""
-    noise = torch.zeros_like(y) if noise is None else noise
-    s = _statistics(model, x, y, noise, chunk)
+def _set_optimal_q(model: VariationalPHSModel, s: dict[str, Tensor]) -> None:
+    """Set q(v) to the optimum for the statistics ``s`` of :func:`_statistics`."""
     M = s["L"].shape[0]
-    B = torch.eye(M, dtype=y.dtype, device=y.device) + s["AiA"]
+    B = torch.eye(M, dtype=s["AiA"].dtype, device=s["AiA"].device) + s["AiA"]
     S = torch.cholesky_inverse(torch.linalg.cholesky(B))
     S = 0.5 * (S + S.T)
     mean = S @ s["Aiy"]
@@ -98,6 +93,22 @@ def set_optimal_variational_distribution(model: VariationalPHSModel, x: Tensor, 
     dist.mean_init_std = jitter_free
     model.variational_strategy.variational_params_initialized.fill_(1)
     model.train(model.training)  # drop stale caches
+
+
+def collapsed_bound(model: VariationalPHSModel, x: Tensor, y: Tensor, noise: Tensor | None = None,
+                    chunk: int = CHUNK) -> Tensor:
+    """The collapsed ELBO per output for states ``x (N, n)``, targets ``y (N, n)``, known noise
+    variances ``noise (N, n)`` (default 0): differentiable in all hyperparameters and Z."""
+    noise = torch.zeros_like(y) if noise is None else noise
+    return _bound(_statistics(model, x, y, noise, chunk), y)
+
+
+@torch.no_grad()
+def set_optimal_variational_distribution(model: VariationalPHSModel, x: Tensor, y: Tensor,
+                                         noise: Tensor | None = None, chunk: int = CHUNK) -> None:
+    """Set q(v) to the optimum :math:`N(B^{-1} A \\Sigma^{-1} y, B^{-1})` for the current hyperparameters."""
+    noise = torch.zeros_like(y) if noise is None else noise
+    _set_optimal_q(model, _statistics(model, x, y, noise, chunk))
 
 
 def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset, *, max_iter: int = 200,
@@ -122,9 +133,7 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset, *, max_ite
     x, y, noise = dataset.tensors
     q_params = {id(p) for p in model.variational_distribution_parameters()}
     params = [p for p in model.parameters() if p.requires_grad and id(p) not in q_params]
-    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=max_iter, max_eval=int(1.25 * max_iter),
-                            tolerance_grad=1e-9, tolerance_change=tolerance, history_size=50,
-                            line_search_fn="strong_wolfe")
+    opt = lbfgs(params, max_iter=max_iter, tolerance=tolerance)
     losses: list[float] = []
     model.train()
     start = time.perf_counter()
@@ -139,9 +148,10 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset, *, max_ite
         return loss
 
     opt.step(closure)
-    set_optimal_variational_distribution(model, x, y, noise, chunk)
-    with torch.no_grad():
-        final = -float(collapsed_bound(model, x, y, noise, chunk))
+    with torch.no_grad():  # one pass over the data gives both q(v) and the final bound (it does not depend on q)
+        stats = _statistics(model, x, y, noise, chunk)
+        _set_optimal_q(model, stats)
+        final = -float(_bound(stats, y))
     model.eval()
     return FitResult(loss=final, losses=losses, evaluations=len(losses), seconds=time.perf_counter() - start)
 
@@ -157,8 +167,7 @@ def collapsed_warm_start(model: VariationalPHSModel, x: Tensor, y: Tensor, noise
     Minibatch ELBO steps alone converge slowly from a poor start: the magnet case's signal variance
     must move by two orders of magnitude from its data-based initial value.
     """
-    if isinstance(num_points, bool) or not isinstance(num_points, int) or num_points < 1:
-        raise ValueError(f"`num_points` must be a positive int; got {num_points!r}")
+    check_int(num_points, "num_points")
     noise = torch.zeros_like(y) if noise is None else noise
     was_training = model.training
     idx = torch.randperm(x.shape[0], generator=torch.Generator().manual_seed(seed))[:num_points].to(x.device)

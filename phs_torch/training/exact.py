@@ -12,7 +12,6 @@ the closure are reusable as one optimisation step (e.g. inside a Lightning modul
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -25,6 +24,7 @@ from torch import Tensor
 
 from ..models.exact import ExactPHSModel
 from ..settings import exact_computations
+from .lbfgs import lbfgs
 from .multistart import best_of_starts
 
 __all__ = ["FitResult", "exact_mll_loss", "fit_exact"]
@@ -93,16 +93,7 @@ def fit_exact(
         return loss
 
     if optimizer == "lbfgs":
-        opt: torch.optim.Optimizer = torch.optim.LBFGS(
-            params,
-            lr=1.0 if lr is None else lr,
-            max_iter=max_iter,
-            max_eval=int(math.ceil(1.25 * max_iter)),
-            tolerance_grad=1e-9,
-            tolerance_change=tolerance,
-            history_size=50,
-            line_search_fn="strong_wolfe",
-        )
+        opt: torch.optim.Optimizer = lbfgs(params, max_iter=max_iter, tolerance=tolerance, lr=1.0 if lr is None else lr)
         opt.step(closure)
     elif optimizer == "adam":
         opt = torch.optim.Adam(params, lr=0.05 if lr is None else lr)
@@ -110,7 +101,6 @@ def fit_exact(
             opt.step(closure)
     else:
         raise ValueError(f"`optimizer` must be 'lbfgs' or 'adam'; got {optimizer!r}")
-    model.eval()
     with torch.no_grad():
         final = float(exact_mll_loss(model.train(), mll))
     model.eval()

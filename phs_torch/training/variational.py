@@ -92,14 +92,14 @@ def fit_variational(
     """
     if epochs < 1 or batch_size < 1:
         raise ValueError(f"`epochs` and `batch_size` must be >= 1; got {epochs}, {batch_size}")
+    if schedule not in ("cosine", "constant"):
+        raise ValueError(f"`schedule` must be 'cosine' or 'constant'; got {schedule!r}")
     num_points = len(dataset)  # type: ignore[arg-type]
     num_outputs = num_points * model.n
     mll = gpytorch.mlls.VariationalELBO(model.likelihood, model, num_data=num_outputs)
     if warm_start_points is not None:
         x_all, y_all, noise_all = dataset.tensors  # type: ignore[attr-defined]
         collapsed_warm_start(model, x_all, y_all, noise_all, warm_start_points, seed=seed)
-    if schedule not in ("cosine", "constant"):
-        raise ValueError(f"`schedule` must be 'cosine' or 'constant'; got {schedule!r}")
     full_batch = batch_size >= num_points
     optimizers: list[torch.optim.Optimizer] = []
     params = list(model.parameters())  # the likelihood is a submodule
@@ -115,8 +115,7 @@ def fit_variational(
     total_steps = epochs * len(loader)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(adam, total_steps) if schedule == "cosine" else None
     result = VariationalFitResult()
-    model.train()
-    model.likelihood.train()
+    model.train()  # the likelihood is a submodule
     start = time.perf_counter()
     for epoch in range(epochs):
         total, count = 0.0, 0
@@ -142,5 +141,4 @@ def fit_variational(
     result.seconds = time.perf_counter() - start
     result.seconds_per_epoch = result.seconds / result.epochs
     model.eval()
-    model.likelihood.eval()
     return result
