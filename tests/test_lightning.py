@@ -204,7 +204,7 @@ def test_variational_warm_start_runs_once_and_never_on_a_restore(tmp_path, monke
         trainer(tmp_path, max_epochs=2).fit(resumed, datamodule=dm, ckpt_path=ckpt)
         trainer(tmp_path).validate(VariationalPHSLightningModule(MAGNET, **options), datamodule=dm, ckpt_path=ckpt)
     assert calls == [40]  # resuming and validating a checkpoint do not fit again
-    assert torch.isfinite(torch.tensor(float(resumed.model.structure.dissipation()[1, 1])))
+    assert torch.isfinite(resumed.model.structure.dissipation()[1, 1].detach())
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

@@ -171,19 +171,19 @@ class PHSKernel(Kernel):
         k = self.base_kernel.forward(a, b)
         return k.to_dense() if hasattr(k, "to_dense") else k  # (P, *batch, 1, 1)
 
-    def _autograd_terms(self, x1: Tensor, x2: Tensor, diag: bool, hessian: bool) -> tuple[Tensor, Tensor, Tensor | None]:
-        """Base kernel k, dk/dx2 and (optionally) the mixed Hessian d2k/dx1 dx2^T by autograd.
+    def _autograd_terms(self, x1: Tensor, x2: Tensor, diag: bool, hessian: bool) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """Base kernel k and, by autograd, either dk/dx2 (``hessian=False``) or the mixed Hessian
+        d2k/dx1 dx2^T (``hessian=True``; the gradient is then None: no caller needs both).
 
         Returns shapes ``(..., *pairs)``, ``(..., *pairs, n)``, ``(..., *pairs, n, n)``; differentiable
         in the hyperparameters when grad mode is on (``create_graph``).
         """
         create_graph = torch.is_grad_enabled()
         n = self.n
+        dk_db = hess = None
         with torch.enable_grad():
             a, b, pair_shape = self._pairs(x1, x2, diag)
             k = self._pairwise_base(a, b)  # (P, *batch, 1, 1)
-            (dk_db,) = torch.autograd.grad(k.sum(), b, create_graph=True)
-            hess = None
             if hessian:
                 (dk_da,) = torch.autograd.grad(k.sum(), a, create_graph=True)
                 rows = [
@@ -191,15 +191,19 @@ class PHSKernel(Kernel):
                     for i in range(n)
                 ]
                 hess = torch.stack(rows, dim=-2)  # (P, *batch, 1, n, n): [i, j] = d2k / da_i db_j
+            else:
+                (dk_db,) = torch.autograd.grad(k.sum(), b, create_graph=create_graph)
         if not create_graph:
-            k, dk_db = k.detach(), dk_db.detach()
+            k = k.detach()
+            dk_db = dk_db.detach() if dk_db is not None else None
             hess = hess.detach() if hess is not None else None
 
         k_out = k.reshape(*pair_shape, *k.shape[1:-2])
         k_out = k_out.movedim(tuple(range(len(pair_shape))), tuple(range(-len(pair_shape), 0)))
-        dk_out = dk_db.reshape(*pair_shape, *dk_db.shape[1:-2], n)
-        dk_out = dk_out.movedim(tuple(range(len(pair_shape))), tuple(range(-len(pair_shape) - 1, -1)))
-        hess_out = None
+        dk_out = hess_out = None
+        if dk_db is not None:
+            dk_out = dk_db.reshape(*pair_shape, *dk_db.shape[1:-2], n)
+            dk_out = dk_out.movedim(tuple(range(len(pair_shape))), tuple(range(-len(pair_shape) - 1, -1)))
         if hess is not None:
             hess_out = hess.reshape(*pair_shape, *hess.shape[1:-3], n, n)
             hess_out = hess_out.movedim(tuple(range(len(pair_shape))), tuple(range(-len(pair_shape) - 2, -2)))
@@ -316,6 +320,7 @@ class PHSKernel(Kernel):
             dk = k.unsqueeze(-1) * r  # d k / d x2 = k Lambda^{-1} (x1 - x2)
         else:
             _, dk, _ = self._autograd_terms(x1, x2, diag=False, hessian=False)
+            assert dk is not None
         if not interconnection:
             return dk.reshape(*dk.shape[:-2], -1)
         A2 = self._interconnection(x2)

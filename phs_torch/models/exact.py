@@ -38,7 +38,6 @@ from .posterior import CrossKind, PHSPredictive
 
 if TYPE_CHECKING:
     from ..data import PHSData
-    from ..sampling import HamiltonianSamples
 
 __all__ = ["ExactPHSModel"]
 
@@ -118,7 +117,6 @@ class ExactPHSModel(PHSPredictive, gpytorch.models.ExactGP):
             else:
                 likelihood = GaussianLikelihood(noise_constraint=GreaterThan(1e-8))
         super().__init__(x, targets.reshape(-1), likelihood)
-        self.mean_module = gpytorch.means.ZeroMean()
         self.covar_module = PHSKernel(structure, base_kernel)
         self.to(DEFAULT_DTYPE)
         self._cache: tuple[Tensor, Tensor] | None = None
@@ -159,22 +157,9 @@ class ExactPHSModel(PHSPredictive, gpytorch.models.ExactGP):
         r"""Training targets :math:`\dot x - G u`, ``(N, n)``."""
         return self.train_targets.view(-1, self.n)
 
-    def forward(self, x: Tensor) -> gpytorch.distributions.MultivariateNormal:
-        covar = self.covar_module(x)
-        mean = torch.zeros(covar.shape[:-1], dtype=x.dtype, device=x.device)
-        return gpytorch.distributions.MultivariateNormal(mean, covar)
-
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
         with exact_computations():
             return super().__call__(*args, **kwargs)
-
-    def train(self, mode: bool = True) -> "ExactPHSModel":
-        self._cache = None
-        return super().train(mode)
-
-    def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> "ExactPHSModel":
-        self._cache = None
-        return super()._apply(fn, *args, **kwargs)
 
     def set_train_data(self, inputs: Any = None, targets: Any = None, strict: bool = True) -> None:
         self._cache = None
@@ -217,13 +202,5 @@ class ExactPHSModel(PHSPredictive, gpytorch.models.ExactGP):
     def _explained_factors(self, cross: Tensor) -> list[tuple[float, Tensor]]:
         L, _ = self.posterior_cache()
         return [(1.0, torch.linalg.solve_triangular(L, cross.transpose(-1, -2), upper=False))]
-
-    # ------------------------------------------------------------------ posterior samples
-    def sample_hamiltonians(self, num_samples: int, **kwargs: Any) -> "HamiltonianSamples":
-        """Posterior sample paths of H: see :func:`phs_torch.sampling.sample_hamiltonians` (``kwargs``:
-        ``num_features``, ``frequencies``, ``seed``, ``structure_posterior``)."""
-        from ..sampling import sample_hamiltonians
-
-        return sample_hamiltonians(self, num_samples, **kwargs)
 
     # ------------------------------------------------------------------ dynamics

@@ -31,8 +31,7 @@ def initialize_from_data(kernel: PHSKernel, likelihood: Likelihood, x: Tensor, y
         ls = inner.lengthscale
         inner.lengthscale = spread.expand_as(ls) if ls.shape[-1] == n else spread.mean()
     if isinstance(base, gpytorch.kernels.ScaleKernel) and kernel.use_closed_form:
-        structure = kernel.structure
-        A = structure.interconnection(None if structure.is_constant else x[:64])
+        A = kernel._interconnection(x[:64])
         A = A if A.dim() == 2 else A.mean(0)
         gain = (A @ torch.diag(spread.pow(-2)) @ A.T).diagonal().mean().clamp_min(1e-8)
         base.outputscale = target_var / gain

@@ -19,15 +19,19 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import torch
+from gpytorch.distributions import MultivariateNormal
 from torch import Tensor, nn
 
 from .._validation import as_tensor, check_finite, check_states
 from ..kernels import PHSKernel
 from ..rollout import InputSignal, PHSVectorField, rollout
 from ..structure import PHSStructure
+
+if TYPE_CHECKING:
+    from ..sampling import HamiltonianSamples
 
 __all__ = ["PHSPredictive", "PREDICTION_CHUNK"]
 
@@ -70,6 +74,7 @@ class PHSPredictive:
 
     covar_module: PHSKernel
     training: bool
+    _cache: Any  # the model's cached posterior factors; dropped on train() and on device/dtype moves
 
     # ------------------------------------------------------------ to be provided by the model
     @property
@@ -89,6 +94,27 @@ class PHSPredictive:
         raise NotImplementedError
 
     # ------------------------------------------------------------ shared
+    def forward(self, x: Tensor) -> MultivariateNormal:
+        """Zero-mean GP prior of the derivative data at ``x (N, n)``: covariance ``(N n, N n)``."""
+        covar = self.covar_module(x)
+        return MultivariateNormal(torch.zeros(covar.shape[:-1], dtype=x.dtype, device=x.device), covar)
+
+    def train(self, mode: bool = True) -> Any:
+        self._cache = None
+        return super().train(mode)  # type: ignore[misc]
+
+    def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> Any:
+        self._cache = None
+        return super()._apply(fn, *args, **kwargs)  # type: ignore[misc]
+
+    def sample_hamiltonians(self, num_samples: int, **kwargs: Any) -> "HamiltonianSamples":
+        """Posterior sample paths of H: see :func:`phs_torch.sampling.sample_hamiltonians` (``kwargs``:
+        ``num_features``, ``frequencies``, ``seed``; for the exact model also ``structure_posterior``;
+        the variational model draws from q(u))."""
+        from ..sampling import sample_hamiltonians
+
+        return sample_hamiltonians(self, num_samples, **kwargs)  # type: ignore[arg-type]
+
     @property
     def structure(self) -> PHSStructure:
         return self.covar_module.structure

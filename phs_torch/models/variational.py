@@ -25,7 +25,7 @@ term is averaged over the B n outputs of the flattened, point-major distribution
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import gpytorch
 import torch
@@ -44,14 +44,16 @@ from ..likelihoods import KnownNoiseGaussianLikelihood
 from ..structure import PHSStructure
 from .posterior import CrossKind, PHSPredictive
 
-if TYPE_CHECKING:
-    from ..sampling import HamiltonianSamples
-
 __all__ = ["HamiltonianInducingStrategy", "VariationalPHSModel", "select_inducing_points"]
 
 
 class HamiltonianInducingStrategy(VariationalStrategy):
     """Whitened variational strategy with inducing values u = H(Z) of the Hamiltonian (see module doc)."""
+
+    def inducing_covariance(self, Z: Tensor) -> Tensor:
+        r""":math:`K_{uu} = \mathrm{Cov}[H(Z), H(Z)]` plus the strategy's jitter on the diagonal: ``(M, M)``."""
+        Kuu = self.model.covar_module.hamiltonian_covariance(Z, Z)
+        return Kuu + self.jitter_val * torch.eye(Z.shape[-2], dtype=Kuu.dtype, device=Kuu.device)
 
     def forward(
         self,
@@ -63,8 +65,7 @@ class HamiltonianInducingStrategy(VariationalStrategy):
         **kwargs: Any,
     ) -> MultivariateNormal:
         kernel: PHSKernel = self.model.covar_module
-        induc_induc_covar = DenseLinearOperator(kernel.hamiltonian_covariance(inducing_points, inducing_points))
-        induc_induc_covar = induc_induc_covar.add_jitter(self.jitter_val)
+        induc_induc_covar = DenseLinearOperator(self.inducing_covariance(inducing_points))
         induc_data_covar = kernel.hamiltonian_cross_covariance(inducing_points, x)  # (M, B n)
         data_data_covar = kernel(x)  # lazy: only its diagonal is evaluated for a diagonal ELBO
         L = self._cholesky_factor(induc_induc_covar)
@@ -142,7 +143,7 @@ class VariationalPHSModel(PHSPredictive, gpytorch.models.ApproximateGP):
             raise ValueError(f"`variational_distribution` must be 'cholesky' or 'natural'; got {variational_distribution!r}")
         strategy = HamiltonianInducingStrategy(self, Z, distribution, learn_inducing_locations=learn_inducing_locations)
         super().__init__(strategy)
-        self.covar_module = PHSKernel(structure.to(DEFAULT_DTYPE), base_kernel)
+        self.covar_module = PHSKernel(structure, base_kernel)
         if likelihood is None:
             likelihood = KnownNoiseGaussianLikelihood(noise_constraint=GreaterThan(1e-10))
         self.likelihood = likelihood
@@ -165,25 +166,9 @@ class VariationalPHSModel(PHSPredictive, gpytorch.models.ApproximateGP):
     def inducing_points(self) -> Tensor:
         return self.variational_strategy.inducing_points
 
-    def forward(self, x: Tensor) -> MultivariateNormal:
-        covar = self.covar_module(x)
-        return MultivariateNormal(torch.zeros(covar.shape[:-1], dtype=x.dtype, device=x.device), covar)
-
     def train(self, mode: bool = True) -> "VariationalPHSModel":
-        self._cache = None
         self.variational_strategy._clear_cache()  # gpytorch keeps the last training Cholesky factor otherwise
         return super().train(mode)
-
-    def _apply(self, fn: Any, *args: Any, **kwargs: Any) -> "VariationalPHSModel":
-        self._cache = None
-        return super()._apply(fn, *args, **kwargs)
-
-    def sample_hamiltonians(self, num_samples: int, **kwargs: Any) -> "HamiltonianSamples":
-        """Posterior sample paths of H drawn from q(u): see :func:`phs_torch.sampling.sample_hamiltonians`
-        (``kwargs``: ``num_features``, ``frequencies``, ``seed``)."""
-        from ..sampling import sample_hamiltonians
-
-        return sample_hamiltonians(self, num_samples, **kwargs)
 
     # ------------------------------------------------------------ PHSPredictive
     @property
@@ -196,10 +181,7 @@ class VariationalPHSModel(PHSPredictive, gpytorch.models.ApproximateGP):
         if self._cache is None:
             strategy = self.variational_strategy
             with torch.no_grad():
-                Z = strategy.inducing_points
-                Kuu = self.covar_module.hamiltonian_covariance(Z, Z)
-                Kuu = Kuu + strategy.jitter_val * torch.eye(Z.shape[0], dtype=Z.dtype, device=Z.device)
-                L = psd_safe_cholesky(Kuu)
+                L = psd_safe_cholesky(strategy.inducing_covariance(strategy.inducing_points))
                 q = strategy.variational_distribution  # q(v) = N(m, S), whitened
                 w = torch.linalg.solve_triangular(L.T, q.mean.unsqueeze(-1), upper=True).squeeze(-1)
                 L_S = psd_safe_cholesky(q.covariance_matrix)

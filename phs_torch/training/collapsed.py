@@ -45,8 +45,7 @@ def _statistics(model: VariationalPHSModel, x: Tensor, y: Tensor, noise: Tensor,
     strategy = model.variational_strategy
     Z = strategy.inducing_points
     M = Z.shape[0]
-    eye = torch.eye(M, dtype=Z.dtype, device=Z.device)
-    L = torch.linalg.cholesky(kernel.hamiltonian_covariance(Z, Z) + strategy.jitter_val * eye)
+    L = torch.linalg.cholesky(strategy.inducing_covariance(Z))
     learned = model.likelihood.noise.reshape(-1)[0]
     stats: dict[str, Tensor] = {"L": L}
     AiA = torch.zeros(M, M, dtype=Z.dtype, device=Z.device)
