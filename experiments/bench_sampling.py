@@ -30,7 +30,7 @@ from phs_torch.data import prepare_data
 from phs_torch.models import ExactPHSModel
 from phs_torch.sampling import sample_hamiltonians
 from phs_torch.structure import DiagonalDissipation, PHSStructure, SkewSymmetricMatrix
-from phs_torch.systems import magnet_input, magnet_oscillator, magnet_training_data
+from phs_torch.systems import magnet_input, magnet_training_data
 from phs_torch.training import fit_exact
 
 

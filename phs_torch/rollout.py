@@ -10,7 +10,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-import torch
 from torch import Tensor, nn
 from torchdiffeq import odeint
 
@@ -80,7 +79,7 @@ def rollout(
     """
     x0 = as_tensor(x0, "x0")
     if x0.dim() == 0:
-        raise ValueError(f"`x0` must have shape (..., n); got a scalar")
+        raise ValueError("`x0` must have shape (..., n); got a scalar")
     if n is not None and x0.shape[-1] != n:
         raise ValueError(f"`x0` must have shape (..., {n}); got shape {tuple(x0.shape)}")
     check_finite(x0, "x0")

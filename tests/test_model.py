@@ -23,7 +23,6 @@ from phs_torch import (
     fit_exact,
     prepare_data,
 )
-from phs_torch.settings import exact_computations
 from phs_torch.systems import KnownPHS, magnet_gradient, magnet_hamiltonian, magnet_oscillator, magnet_training_data, simulate
 
 D64 = torch.float64

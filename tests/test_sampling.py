@@ -17,7 +17,7 @@ from torch import nn
 from phs_torch.bands import TrajectoryBands, quantiles, sample_rollout
 from phs_torch.models import ExactPHSModel
 from phs_torch.rollout import rollout
-from phs_torch.sampling import HamiltonianSamples, StructurePosterior, laplace_structure, sample_hamiltonians
+from phs_torch.sampling import StructurePosterior, laplace_structure, sample_hamiltonians
 from phs_torch.structure import DiagonalDissipation, PHSStructure, SkewSymmetricMatrix
 from phs_torch.systems import magnet_oscillator
 from phs_torch.training import exact_mll_loss, fit_exact

@@ -221,11 +221,32 @@ class PHSLightningModule(pl.LightningModule):
         """Posterior-mean state derivative at ``x (M, n)``."""
         return self.predict_derivative(x, u)
 
+    @staticmethod
+    def batch_input(batch: dict[str, Tensor]) -> Tensor | None:
+        """A batch's inputs ``u (B, m)``, or None when the system has none (the datamodule sends ``(B, 0)``)."""
+        u = batch.get("u")
+        return u if u is not None and u.shape[-1] > 0 else None
+
+    def _log_derivative_rmse(self, batch: dict[str, Tensor], stage: str) -> Tensor:
+        pred = self.predict_derivative(batch["x"], self.batch_input(batch))
+        rmse = (pred - batch["dx"]).pow(2).mean().sqrt()
+        self.log(f"{stage}/derivative_rmse", rmse, prog_bar=stage == "val", batch_size=batch["x"].shape[0], sync_dist=True)
+        return rmse
+
+    @evaluation_step
+    def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+        """RMSE of the predicted state derivative against the held-out trajectories' estimates."""
+        return self._log_derivative_rmse(batch, "val")
+
+    @evaluation_step
+    def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
+        """As :meth:`validation_step`, logged as ``test/derivative_rmse``."""
+        return self._log_derivative_rmse(batch, "test")
+
     @evaluation_step
     def predict_step(self, batch: dict[str, Tensor], batch_idx: int) -> dict[str, Tensor]:
         """Per batch of points: mean and variance of the state derivative, and H's mean and variance."""
-        u = batch.get("u")
-        u = u if u is not None and u.shape[-1] > 0 else None
+        u = self.batch_input(batch)
         mean, var = self.predict_derivative(batch["x"], u, return_var=True)
         H, H_var = self.predict_hamiltonian(batch["x"], return_var=True)
         return {"x": batch["x"], "dx_mean": mean, "dx_var": var, "H_mean": H, "H_var": H_var}

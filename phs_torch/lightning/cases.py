@@ -28,8 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -55,6 +54,16 @@ def _magnet_eval_points() -> Tensor:
     g = torch.linspace(-4.0, 4.0, 81, dtype=DEFAULT_DTYPE)
     X1, X2 = torch.meshgrid(g, g, indexing="ij")
     return torch.stack([X1.reshape(-1), X2.reshape(-1)], -1)
+
+
+def time_grid(t_end: float, dt: float, t_start: float = 0.0) -> Tensor:
+    """``t_start, t_start + dt, ..., t_end`` (float64; t_end included when it is on the grid)."""
+    if not dt > 0:
+        raise ConfigError(f"dt: must be positive; got {dt}")
+    if not t_end > t_start:
+        raise ConfigError(f"t_end: must be larger than t_start = {t_start}; got {t_end}")
+    steps = int(math.floor((t_end - t_start) / dt + 1e-9))
+    return t_start + torch.arange(steps + 1, dtype=torch.float64) * dt
 
 
 # ---------------------------------------------------------------- two coupled mass-spring-dampers
@@ -146,13 +155,10 @@ class KnownCase:
     dt: float
     true_dissipation: tuple[float, ...]
     description: str = ""
-    defaults: dict[str, Any] = field(default_factory=dict)
 
-    def test_times(self, t_end: float | None = None, dt: float | None = None) -> Tensor:
-        t_end = self.t_end if t_end is None else t_end
-        dt = self.dt if dt is None else dt
-        steps = int(math.floor(t_end / dt + 1e-9))
-        return torch.arange(steps + 1, dtype=DEFAULT_DTYPE) * dt
+    def test_times(self) -> Tensor:
+        """The test trajectory's times ``0, dt, ..., t_end``."""
+        return time_grid(self.t_end, self.dt)
 
 
 CASES: dict[str, KnownCase] = {

@@ -43,11 +43,6 @@ class PHSPointDataset(Dataset):
         d = self.data
         return {"x": d.x[i], "dx": d.dx[i], "dx_var": self._noise[i], "u": self._u[i]}
 
-    def full_batch(self) -> dict[str, Tensor]:
-        """All points as one batch (what a full-batch loader yields)."""
-        d = self.data
-        return {"x": d.x, "dx": d.dx, "dx_var": self._noise, "u": self._u}
-
 
 class PHSDataModule(pl.LightningDataModule):
     """Trajectories from a file or a known system, derivative estimation, split by trajectory.

@@ -29,7 +29,7 @@ from ..data import PHSData
 from ..models.exact import ExactPHSModel
 from ..training import exact_mll_loss
 from ..training.lbfgs import lbfgs
-from .base import PHSLightningModule, evaluation_step
+from .base import PHSLightningModule
 
 __all__ = ["ExactPHSLightningModule"]
 
@@ -168,21 +168,3 @@ class ExactPHSLightningModule(PHSLightningModule):
             elif isinstance(lik, GaussianLikelihood) and not isinstance(lik, FixedNoiseGaussianLikelihood):
                 out["noise"] = float(lik.noise.reshape(-1)[0])
         return out
-
-    # ------------------------------------------------------------------ validation
-    @evaluation_step
-    def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
-        """RMSE of the predicted state derivative against the held-out trajectories' estimates."""
-        u = batch["u"] if batch["u"].shape[-1] > 0 else None
-        pred = self.predict_derivative(batch["x"], u)
-        rmse = (pred - batch["dx"]).pow(2).mean().sqrt()
-        self.log("val/derivative_rmse", rmse, prog_bar=True, batch_size=batch["x"].shape[0])
-        return rmse
-
-    @evaluation_step
-    def test_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
-        u = batch["u"] if batch["u"].shape[-1] > 0 else None
-        pred = self.predict_derivative(batch["x"], u)
-        rmse = (pred - batch["dx"]).pow(2).mean().sqrt()
-        self.log("test/derivative_rmse", rmse, batch_size=batch["x"].shape[0])
-        return rmse

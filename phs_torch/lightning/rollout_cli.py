@@ -21,7 +21,6 @@ sample axis: ``mean (T, B, n)``, ``samples (T, S, B, n)``.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any, Literal
 
@@ -31,20 +30,11 @@ from torch import Tensor
 
 from ..config import ConfigError
 from .base import PHSLightningModule, load_phs_checkpoint
+from .cases import time_grid
 
 __all__ = ["RolloutResult", "rollout_checkpoint", "sampled_rollout", "plot_rollout", "main"]
 
 RolloutResult = dict[str, np.ndarray]
-
-
-def time_grid(t_end: float, dt: float, t_start: float = 0.0) -> Tensor:
-    """``t_start, t_start + dt, ..., t_end`` (float64; t_end included when it is on the grid)."""
-    if not dt > 0:
-        raise ConfigError(f"dt: must be positive; got {dt}")
-    if not t_end > t_start:
-        raise ConfigError(f"t_end: must be larger than t_start = {t_start}; got {t_end}")
-    steps = int(math.floor((t_end - t_start) / dt + 1e-9))
-    return t_start + torch.arange(steps + 1, dtype=torch.float64) * dt
 
 
 def sampled_rollout(

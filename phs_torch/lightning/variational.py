@@ -32,7 +32,7 @@ from ..models.initialization import initialize_from_data
 from ..models.variational import VariationalPHSModel, select_inducing_points
 from ..training.collapsed import collapsed_warm_start
 from ..training.variational import variational_elbo_loss
-from .base import PHSLightningModule, evaluation_step
+from .base import PHSLightningModule
 
 __all__ = ["VariationalPHSLightningModule"]
 
@@ -148,8 +148,8 @@ class VariationalPHSLightningModule(PHSLightningModule):
         return [ngd, torch.optim.Adam(rest, lr=self.hparams.lr)]
 
     def _batch_terms(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor, Tensor | None]:
-        x, dx, u = batch["x"], batch["dx"], batch["u"]
-        y = dx - self.structure.input_term(x, u if u.shape[-1] > 0 else None)
+        x, dx = batch["x"], batch["dx"]
+        y = dx - self.structure.input_term(x, self.batch_input(batch))
         return x, y, batch["dx_var"] if self.hparams.derivative_noise else None
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor | None:
@@ -178,12 +178,3 @@ class VariationalPHSLightningModule(PHSLightningModule):
             if isinstance(model.likelihood, GaussianLikelihood):
                 values["noise"] = float(model.likelihood.noise.reshape(-1)[0])
         self.log_dict({k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}, sync_dist=True)
-
-    # ------------------------------------------------------------------ validation
-    @evaluation_step
-    def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
-        u = batch["u"] if batch["u"].shape[-1] > 0 else None
-        pred = self.predict_derivative(batch["x"], u)
-        mse = (pred - batch["dx"]).pow(2).mean()
-        self.log("val/derivative_rmse", mse.sqrt(), prog_bar=True, batch_size=batch["x"].shape[0], sync_dist=True)
-        return mse
