@@ -249,6 +249,53 @@ def _trajectories(t: Any, x: Any, dtype: torch.dtype, device: torch.device | Non
     return out_t, out_x
 
 
+def _standardisation(t: Tensor, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Units of a standardised fit of the segment ``t (N,)``, ``x (N, n)``: its time span T and the
+    per-component mean and std of x (std 1 for a constant component)."""
+    mu, sd = x.mean(0), x.std(0)
+    return t[-1] - t[0], mu, torch.where(sd > 0, sd, torch.ones_like(sd))
+
+
+def _hyperparameters_in_data_units(model: _TimeGP, T: Tensor, mu: Tensor, sd: Tensor) -> dict[str, Tensor]:
+    """A fitted time-GP's hyperparameters, ``(n,)`` each, in the units of t and x."""
+    return {
+        "lengthscale": T * model.covar_module.base_kernel.lengthscale.detach().view(-1),
+        "outputscale": sd.square() * model.covar_module.outputscale.detach(),
+        "noise": sd.square() * model.likelihood.noise.detach().view(-1),
+        "mean": mu + sd * model.mean_module.constant.detach(),
+    }
+
+
+def _in_data_units(T: Tensor, mu: Tensor, sd: Tensor, mean: Tensor, var: Tensor, dmean: Tensor,
+                   dvar: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Standardised posteriors ``(N, n)`` of y and dy/ds back in data units: x_smooth, its variance,
+    dx/dt and its variance (d x / d t = (std / T) d y / d s)."""
+    rate = sd / T
+    return mu + sd * mean, sd.square() * var, rate * dmean, rate.square() * dvar
+
+
+def _assemble(ts: list[Tensor], xs: list[Tensor], smoothed: list[tuple[Tensor, Tensor, Tensor, Tensor]],
+              hyperparameters: list[dict[str, Tensor]], dx_cov: list[Tensor] | None = None) -> DerivativeEstimate:
+    """One :class:`DerivativeEstimate` from per-trajectory ``(x_smooth, x_smooth_var, dx, dx_var)``."""
+    columns = list(zip(*smoothed))
+    return DerivativeEstimate(
+        t=torch.cat(ts),
+        x=torch.cat(xs),
+        x_smooth=torch.cat(columns[0]),
+        x_smooth_var=torch.cat(columns[1]),
+        dx=torch.cat(columns[2]),
+        dx_var=torch.cat(columns[3]),
+        trajectory=_trajectory_index(ts),
+        dx_cov=dx_cov,
+        hyperparameters=hyperparameters,
+    )
+
+
+def _trajectory_index(ts: list[Tensor]) -> Tensor:
+    """``(N,)`` trajectory number of every row of the concatenated trajectories."""
+    return torch.cat([torch.full((tk.shape[0],), k, dtype=torch.int64, device=tk.device) for k, tk in enumerate(ts)])
+
+
 def estimate_derivatives(
     t: Any,
     x: Any,
@@ -281,45 +328,21 @@ def estimate_derivatives(
     check_int(max_iter, "max_iter")
     device = _first_device(t, x)
     ts, xs = _trajectories(t, x, dtype, device)
-    rows: dict[str, list[Tensor]] = {k: [] for k in ("xs", "xv", "dx", "dv", "traj")}
+    smoothed: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []
     covs: list[Tensor] = []
     hypers: list[dict[str, Tensor]] = []
     with exact_computations():
-        for k, (tk, xk) in enumerate(zip(ts, xs)):
-            t0, T = tk[0], tk[-1] - tk[0]
-            mu, sd = xk.mean(0), xk.std(0)
-            sd = torch.where(sd > 0, sd, torch.ones_like(sd))
-            s, y = (tk - t0) / T, ((xk - mu) / sd).mT.contiguous()
+        for tk, xk in zip(ts, xs):
+            T, mu, sd = _standardisation(tk, xk)
+            s, y = (tk - tk[0]) / T, ((xk - mu) / sd).mT.contiguous()
             model = _fit(s, y, max_iter)
             with torch.no_grad():
                 mean, var, dmean, dvar, dcov = _posterior(model, s, y, return_covariance)
-                rate = sd / T  # d x / d t = (std / T) d y / d s
-                rows["xs"].append(mu + sd * mean.mT)
-                rows["xv"].append(sd.square() * var.mT)
-                rows["dx"].append(rate * dmean.mT)
-                rows["dv"].append(rate.square() * dvar.mT)
-                rows["traj"].append(torch.full((tk.shape[0],), k, dtype=torch.int64, device=tk.device))
+                smoothed.append(_in_data_units(T, mu, sd, mean.mT, var.mT, dmean.mT, dvar.mT))
                 if dcov is not None:
-                    covs.append(rate.square()[:, None, None] * dcov)
-                hypers.append(
-                    {
-                        "lengthscale": T * model.covar_module.base_kernel.lengthscale.detach().view(-1),
-                        "outputscale": sd.square() * model.covar_module.outputscale.detach(),
-                        "noise": sd.square() * model.likelihood.noise.detach().view(-1),
-                        "mean": mu + sd * model.mean_module.constant.detach(),
-                    }
-                )
-    return DerivativeEstimate(
-        t=torch.cat(ts),
-        x=torch.cat(xs),
-        x_smooth=torch.cat(rows["xs"]),
-        x_smooth_var=torch.cat(rows["xv"]),
-        dx=torch.cat(rows["dx"]),
-        dx_var=torch.cat(rows["dv"]),
-        trajectory=torch.cat(rows["traj"]),
-        dx_cov=covs if return_covariance else None,
-        hyperparameters=hypers,
-    )
+                    covs.append((sd / T).square()[:, None, None] * dcov)
+                hypers.append(_hyperparameters_in_data_units(model, T, mu, sd))
+    return _assemble(ts, xs, smoothed, hypers, covs if return_covariance else None)
 
 
 def measured_derivatives(t: Any, x: Any, dx: Any, dx_var: Any = None) -> DerivativeEstimate:
@@ -361,7 +384,6 @@ def measured_derivatives(t: Any, x: Any, dx: Any, dx_var: Any = None) -> Derivat
         var = torch.cat(per_trajectory(dx_var, "dx_var"))
     if bool((var < 0).any()):
         raise ValueError("`dx_var` must be non-negative")
-    traj = torch.cat([torch.full((tk.shape[0],), k, dtype=torch.int64, device=X.device) for k, tk in enumerate(ts)])
     return DerivativeEstimate(
         t=torch.cat(ts),
         x=X,
@@ -369,7 +391,7 @@ def measured_derivatives(t: Any, x: Any, dx: Any, dx_var: Any = None) -> Derivat
         x_smooth_var=torch.zeros_like(X),
         dx=torch.cat(dxs),
         dx_var=var,
-        trajectory=traj,
+        trajectory=_trajectory_index(ts),
         dx_cov=None,
         hyperparameters=[{} for _ in ts],
     )

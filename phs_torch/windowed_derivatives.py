@@ -45,7 +45,16 @@ from linear_operator.utils.cholesky import psd_safe_cholesky
 from torch import Tensor
 
 from ._validation import as_tensor, check_finite, check_int
-from .derivatives import DerivativeEstimate, _first_device, _fit, _trajectories
+from .derivatives import (
+    DerivativeEstimate,
+    _assemble,
+    _first_device,
+    _fit,
+    _hyperparameters_in_data_units,
+    _in_data_units,
+    _standardisation,
+    _trajectories,
+)
 from .settings import exact_computations
 
 __all__ = ["estimate_derivatives_windowed"]
@@ -107,17 +116,9 @@ def _fit_hyperparameters(t: Tensor, x: Tensor, segments: list[tuple[int, int]], 
     fits = []
     for a, b in segments:
         ts, xs = t[a:b], x[a:b]
-        T, mu, sd = ts[-1] - ts[0], xs.mean(0), xs.std(0)
-        sd = torch.where(sd > 0, sd, torch.ones_like(sd))
+        T, mu, sd = _standardisation(ts, xs)
         model = _fit((ts - ts[0]) / T, ((xs - mu) / sd).mT.contiguous(), max_iter)
-        fits.append(
-            {
-                "lengthscale": T * model.covar_module.base_kernel.lengthscale.detach().view(-1),
-                "outputscale": sd.square() * model.covar_module.outputscale.detach(),
-                "noise": sd.square() * model.likelihood.noise.detach().view(-1),
-                "mean": mu + sd * model.mean_module.constant.detach(),
-            }
-        )
+        fits.append(_hyperparameters_in_data_units(model, T, mu, sd))
     if len(fits) == 1:
         return fits[0]
     best = torch.stack([f["outputscale"] for f in fits]).argmax(0, keepdim=True)  # (1, n)
@@ -339,16 +340,14 @@ def estimate_derivatives_windowed(
     given = None
     if hyperparameters is not None:
         given = _check_hyperparameters(hyperparameters, len(ts), xs[0].shape[1], dtype, xs[0].device)
-    rows: dict[str, list[Tensor]] = {k: [] for k in ("xs", "xv", "dx", "dv", "traj")}
+    smoothed: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []
     hypers: list[dict[str, Tensor]] = []
     with exact_computations():
         for k, (tk, xk) in enumerate(zip(ts, xs)):
             # units of the windows' standardisation: those of the central segment (the whole
             # trajectory when it has at most P points, as in the exact estimator)
             a, b = _central_segment(tk.shape[0], hyperparameter_points)
-            T = tk[b - 1] - tk[a]
-            mu, sd = xk[a:b].mean(0), xk[a:b].std(0)
-            sd = torch.where(sd > 0, sd, torch.ones_like(sd))
+            T, mu, sd = _standardisation(tk[a:b], xk[a:b])
             if given is None:
                 segments = _segments(tk.shape[0], hyperparameter_points, hyperparameter_segments)
                 hyp = _fit_hyperparameters(tk, xk, segments, max_iter)
@@ -361,21 +360,6 @@ def estimate_derivatives_windowed(
                 mean, var, dmean, dvar = _windowed_posterior(
                     tk, (xk - mu) / sd, T, kernel, noise, constant, window, overlap, chunk
                 )
-            rate = sd / T  # d x / d t = (std / T) d y / d s
-            rows["xs"].append(mu + sd * mean)
-            rows["xv"].append(sd.square() * var)
-            rows["dx"].append(rate * dmean)
-            rows["dv"].append(rate.square() * dvar)
-            rows["traj"].append(torch.full((tk.shape[0],), k, dtype=torch.int64, device=tk.device))
+            smoothed.append(_in_data_units(T, mu, sd, mean, var, dmean, dvar))
             hypers.append(hyp)
-    return DerivativeEstimate(
-        t=torch.cat(ts),
-        x=torch.cat(xs),
-        x_smooth=torch.cat(rows["xs"]),
-        x_smooth_var=torch.cat(rows["xv"]),
-        dx=torch.cat(rows["dx"]),
-        dx_var=torch.cat(rows["dv"]),
-        trajectory=torch.cat(rows["traj"]),
-        dx_cov=None,
-        hyperparameters=hypers,
-    )
+    return _assemble(ts, xs, smoothed, hypers)
