@@ -236,14 +236,9 @@ class Model:
         rbf.raw_lengthscale.requires_grad_(bool(mask.any()))
         if bool(mask.any()) and not bool(mask.all()):  # freeze single lengthscales: zero their gradient
             rbf.raw_lengthscale.register_hook(lambda g: g * mask.to(g.device, g.dtype))
-        lik = model.likelihood
-        noise = _f64(hyp.sn_[0] ** 2)
-        if isinstance(lik, FixedNoiseGaussianLikelihood):
-            lik.second_noise = noise
-            lik.second_noise_covar.raw_noise.requires_grad_(hyp.sn_[1])
-        else:
-            lik.noise = noise
-            lik.raw_noise.requires_grad_(hyp.sn_[1])
+        noise = _learned_noise(model.likelihood)
+        noise.noise = _f64(hyp.sn_[0] ** 2)
+        noise.raw_noise.requires_grad_(hyp.sn_[1])
 
     def _data_scaled_start(self, model: ExactPHSModel) -> None:
         """Data-scaled initial sd, l and sn where they are learned (fixed ones keep the user's value)."""
@@ -258,16 +253,11 @@ class Model:
             ls[..., fixed] = torch.tensor(hyp.l_[0], dtype=ls.dtype)[fixed]
             rbf.lengthscale = ls
         if not hyp.sn_[1]:
-            lik = model.likelihood
-            if isinstance(lik, FixedNoiseGaussianLikelihood):
-                lik.second_noise = _f64(hyp.sn_[0] ** 2)
-            else:
-                lik.noise = _f64(hyp.sn_[0] ** 2)
+            _learned_noise(model.likelihood).noise = _f64(hyp.sn_[0] ** 2)
 
     def _read_hyp(self) -> None:
         scale, rbf = self._kernels()
-        lik = self.model_.likelihood
-        noise = lik.second_noise if isinstance(lik, FixedNoiseGaussianLikelihood) else lik.noise
+        noise = _learned_noise(self.model_.likelihood).noise
         self.hyp_.sn_[0] = float(noise.detach().sqrt().reshape(-1)[0])
         self.hyp_.sd_[0] = float(scale.outputscale.detach().sqrt())
         self.hyp_.l_[0] = rbf.lengthscale.detach().reshape(-1).tolist()
@@ -357,23 +347,22 @@ class Model:
             except ValueError as err:  # e.g. a damping at its bound 0: keep the point estimate
                 warnings.warn(f"J/R entries kept at their fitted values (no Laplace approximation): {err}", stacklevel=2)
         samples = sample_hamiltonians(self.model_, num_samples, seed=seed, structure_posterior=posterior)
-        drift = samples.vector_field()
-        if u is None:
-            field = drift
-        else:
-            G = G if G is not None else self.G_
-            if G is None:
-                raise ValueError("an input `u` needs an input matrix `G`")
-            G_t, u_t = _numpy_input_matrix(G, self.n), _numpy_signal(u)
-
-            def field(t: Tensor, x: Tensor) -> Tensor:
-                return drift(t, x) + (G_t(x) @ u_t(t).to(x).unsqueeze(-1)).squeeze(-1)
+        field = samples.vector_field()
+        if u is not None:
+            field = _with_input(field, _numpy_input_matrix(self._input_matrix(G), self.n), _numpy_signal(u))
 
         from .rollout import rollout
 
         with torch.no_grad():
             traj = rollout(field, x0t.expand(num_samples, self.n).clone(), t_span, rtol=1e-6, atol=1e-8, n=self.n)
         return traj.transpose(0, 1).detach().cpu().numpy()
+
+    def _input_matrix(self, G: Callable[[np.ndarray], Any] | None) -> Callable[[np.ndarray], Any]:
+        """The test-time G for an input ``u``: the given one, else the training one."""
+        G = G if G is not None else self.G_
+        if G is None:
+            raise ValueError("an input `u` needs an input matrix `G`")
+        return G
 
     def pred_dx(self, x: Any, t_span: Any = 0.0, G: Callable[[np.ndarray], Any] | None = None,
                 u: Callable[[float], Any] | None = None) -> np.ndarray:
@@ -387,11 +376,8 @@ class Model:
         self.model_.eval()
         xt = torch.as_tensor(x_arr, dtype=DEFAULT_DTYPE).reshape(1, -1)
         dx = self.model_.predict_derivative(check_finite(xt, "x")).detach()[0].cpu().numpy()
-        G = G if G is not None else (self.G_ if u is not None else None)
         if u is not None:
-            if G is None:
-                raise ValueError("an input `u` needs an input matrix `G`")
-            g = np.asarray(G(x_arr), dtype=np.float64)
+            g = np.asarray(self._input_matrix(G)(x_arr), dtype=np.float64)
             dx = dx + (g.reshape(self.n, -1) @ np.asarray(u(float(np.asarray(t_span).reshape(-1)[0])), dtype=np.float64).reshape(-1))
         return dx
 
@@ -403,10 +389,9 @@ class Model:
         if u is None:
             traj = self.model_.rollout(x0t, t_span)
         else:
-            G = G if G is not None else self.G_
-            if G is None:
-                raise ValueError("an input `u` needs an input matrix `G`")
-            field = _compat_field(self.model_, _numpy_input_matrix(G, self.n), _numpy_signal(u))
+            model = self.model_
+            field = _with_input(lambda t, x: model.drift(x), _numpy_input_matrix(self._input_matrix(G), self.n),
+                                _numpy_signal(u))
             with torch.no_grad():
                 from .rollout import rollout
 
@@ -422,13 +407,19 @@ class Model:
         return model.pred_trajectory(t_pred, x0, G_test, u_test)
 
 
-def _compat_field(model: ExactPHSModel, G: Callable[[Tensor], Tensor], u: Callable[[Tensor], Tensor] | None):
-    """Mean vector field with a test-time G and u that may differ from the training ones."""
+def _with_input(drift: Callable[[Tensor, Tensor], Tensor], G: Callable[[Tensor], Tensor],
+                u: Callable[[Tensor], Tensor]) -> Callable[[Tensor, Tensor], Tensor]:
+    """``(t, x) -> drift(t, x) + G(x) u(t)`` with a test-time G and u that may differ from the training ones."""
 
     def field(t: Tensor, x: Tensor) -> Tensor:
-        dx = model.drift(x)
-        if u is not None:
-            dx = dx + (G(x) @ u(t).to(x).unsqueeze(-1)).squeeze(-1)
-        return dx
+        return drift(t, x) + (G(x) @ u(t).to(x).unsqueeze(-1)).squeeze(-1)
 
     return field
+
+
+def _learned_noise(likelihood: Any) -> Any:
+    """The learned homoscedastic noise module (``.noise``, ``.raw_noise``) of the model's likelihood:
+    the additional noise next to fixed derivative variances, or the only one."""
+    if isinstance(likelihood, FixedNoiseGaussianLikelihood):
+        return likelihood.second_noise_covar
+    return likelihood.noise_covar
