@@ -606,7 +606,7 @@ def sample_hamiltonians(
         raise TypeError(f"`model` must be an ExactPHSModel or a VariationalPHSModel; got {type(model).__name__}")
     S = _check_positive_int(num_samples, "num_samples")
     F = _check_positive_int(num_features, "num_features", even=True)
-    if frequencies not in ("random", "quadrature"):
+    if frequencies not in ("random", "quadrature"):  # checked before any work (_frequencies runs later)
         raise ValueError(f"`frequencies` must be 'random' or 'quadrature'; got {frequencies!r}")
     gen = _generator(seed)
     if isinstance(model, VariationalPHSModel):
@@ -633,7 +633,8 @@ def sample_hamiltonians(
     omega, rho = _frequencies(frequencies, F, n, inv_lam, gen)
     F = 2 * rho.numel()
     prior_weights = _randn((S, F), gen, X) * (outputscale.sqrt() * rho.sqrt().repeat(2))
-    eps = _noise_draws(_noise_covariance(model), S, gen)  # (S, N n)
+    noise = _noise_covariance(model)
+    eps = _noise_draws(noise, S, gen)  # (S, N n)
 
     # grad H0_s at the training points: one (S, F) @ (F, N n) matmul
     z = X @ omega.T  # (N, F/2)
@@ -641,33 +642,28 @@ def sample_hamiltonians(
     grad0 = (prior_weights @ dphi.permute(1, 0, 2).reshape(F, N * n)).view(S, N, n)
 
     with torch.no_grad(), exact_computations():
-        if structure_posterior is None:
-            struct_copy, skew, dissipation = _point_structure(structure, S, n)
-            if structure.is_constant:
-                A_train = (skew - dissipation).unsqueeze(1)  # (S, 1, n, n)
-            else:
-                A_train = structure.interconnection(X).detach().unsqueeze(0)  # (1, N, n, n)
-            resid = y - (A_train @ grad0.unsqueeze(-1)).squeeze(-1).reshape(S, N * n) - eps
-            L, _ = model.posterior_cache()
-            v = torch.cholesky_solve(resid.T, L).T.reshape(S, N, n)
-        else:
+        struct_copy, skew, dissipation = _point_structure(structure, S, n)
+        if structure_posterior is not None:  # one J/R draw per path
             theta = structure_posterior.sample(S, gen).to(X)
             skew, dissipation = structure_posterior.interconnections(structure, theta)
-            A_train = (skew - dissipation).unsqueeze(1)
-            resid = y - (A_train @ grad0.unsqueeze(-1)).squeeze(-1).reshape(S, N * n) - eps
-            noise = _noise_covariance(model)
+        if structure.is_constant:
+            A_train = (skew - dissipation).unsqueeze(1)  # (S, 1, n, n)
+        else:
+            A_train = structure.interconnection(X).detach().unsqueeze(0)  # (1, N, n, n)
+        resid = y - (A_train @ grad0.unsqueeze(-1)).squeeze(-1).reshape(S, N * n) - eps
+        if structure_posterior is None:
+            L, _ = model.posterior_cache()
+            v = torch.cholesky_solve(resid.T, L).T.reshape(S, N, n)
+        else:  # each path has its own K_y = A_s K A_s^T + Sigma
             kernel = model.covar_module
             vs = []
             for s in range(S):
                 A = A_train[s, 0]
                 K = _to_point_major(kernel._se_constant_blocks(X, X, False, A, A)) + noise
-                Ls = psd_safe_cholesky(K)
-                vs.append(torch.cholesky_solve(resid[s].unsqueeze(-1), Ls).squeeze(-1))
+                vs.append(torch.cholesky_solve(resid[s].unsqueeze(-1), psd_safe_cholesky(K)).squeeze(-1))
             v = torch.stack(vs).reshape(S, N, n)
         update = (A_train.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1) * inv_lam  # Lambda^{-1} A^T v: (S, N, n)
 
-    if structure_posterior is not None:
-        struct_copy = _point_structure(structure, S, n)[0]
     return HamiltonianSamples(
         frequencies=omega,
         frequency_weights=rho,
