@@ -19,8 +19,10 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
+import gpytorch
 import lightning.pytorch as pl
 import torch
+from gpytorch.likelihoods import FixedNoiseGaussianLikelihood, GaussianLikelihood
 from torch import Tensor, nn
 
 from ..config import ConfigError, build_structure, validate_structure_spec
@@ -220,6 +222,29 @@ class PHSLightningModule(pl.LightningModule):
     def forward(self, x: Tensor, u: Tensor | None = None) -> Tensor:
         """Posterior-mean state derivative at ``x (M, n)``."""
         return self.predict_derivative(x, u)
+
+    def learned_values(self) -> dict[str, float]:
+        """Scalars worth logging: the diagonal of R, the signal variance, the lengthscales, the learned noise."""
+        model = self._require_model()
+        out: dict[str, float] = {}
+        with torch.no_grad():
+            R = model.structure.dissipation()
+            if R.dim() == 2:
+                for i in range(R.shape[0]):
+                    out[f"R_{i}{i}"] = float(R[i, i])
+            base = model.covar_module.base_kernel
+            if isinstance(base, gpytorch.kernels.ScaleKernel):
+                out["outputscale"] = float(base.outputscale)
+                base = base.base_kernel
+            if getattr(base, "has_lengthscale", False):
+                for i, v in enumerate(base.lengthscale.reshape(-1).tolist()):
+                    out[f"lengthscale_{i}"] = v
+            lik = model.likelihood
+            if isinstance(lik, FixedNoiseGaussianLikelihood) and lik.second_noise_covar is not None:
+                out["noise"] = float(lik.second_noise.reshape(-1)[0])
+            elif isinstance(lik, GaussianLikelihood) and not isinstance(lik, FixedNoiseGaussianLikelihood):
+                out["noise"] = float(lik.noise.reshape(-1)[0])
+        return out
 
     @staticmethod
     def batch_input(batch: dict[str, Tensor]) -> Tensor | None:

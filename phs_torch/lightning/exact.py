@@ -18,9 +18,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-import gpytorch
 import torch
-from gpytorch.likelihoods import FixedNoiseGaussianLikelihood, GaussianLikelihood
+from gpytorch.likelihoods import FixedNoiseGaussianLikelihood
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor
 
@@ -145,26 +144,3 @@ class ExactPHSLightningModule(PHSLightningModule):
         values = {"train/loss": loss, "train/evaluations": float(self.evaluations), **self.learned_values()}
         self.log_dict({k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}, sync_dist=True)
         self.log("loss", torch.tensor(loss, dtype=torch.float64), prog_bar=True, logger=False, sync_dist=True)
-
-    def learned_values(self) -> dict[str, float]:
-        """Scalars worth logging: diagonal of R, learnable J entries, signal, lengthscales, noise."""
-        model = self._require_model()
-        out: dict[str, float] = {}
-        with torch.no_grad():
-            R = model.structure.dissipation()
-            if R.dim() == 2:
-                for i in range(R.shape[0]):
-                    out[f"R_{i}{i}"] = float(R[i, i])
-            base = model.covar_module.base_kernel
-            if isinstance(base, gpytorch.kernels.ScaleKernel):
-                out["outputscale"] = float(base.outputscale)
-                base = base.base_kernel
-            if getattr(base, "has_lengthscale", False):
-                for i, v in enumerate(base.lengthscale.reshape(-1).tolist()):
-                    out[f"lengthscale_{i}"] = v
-            lik = model.likelihood
-            if isinstance(lik, FixedNoiseGaussianLikelihood) and lik.second_noise_covar is not None:
-                out["noise"] = float(lik.second_noise.reshape(-1)[0])
-            elif isinstance(lik, GaussianLikelihood) and not isinstance(lik, FixedNoiseGaussianLikelihood):
-                out["noise"] = float(lik.noise.reshape(-1)[0])
-        return out

@@ -23,7 +23,6 @@ from typing import Any, Literal
 
 import gpytorch
 import torch
-from gpytorch.likelihoods import GaussianLikelihood
 from torch import Tensor
 
 from ..config import ConfigError
@@ -169,12 +168,5 @@ class VariationalPHSLightningModule(PHSLightningModule):
         return loss if self.automatic_optimization else None
 
     def on_train_epoch_end(self) -> None:
-        model = self._require_model()
-        with torch.no_grad():
-            values: dict[str, float] = {}
-            R = model.structure.dissipation()
-            if R.dim() == 2:
-                values.update({f"R_{i}{i}": float(R[i, i]) for i in range(R.shape[0])})
-            if isinstance(model.likelihood, GaussianLikelihood):
-                values["noise"] = float(model.likelihood.noise.reshape(-1)[0])
+        values = self.learned_values()
         self.log_dict({k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}, sync_dist=True)
