@@ -32,9 +32,8 @@ SIZES = {10_000: (10, 1_000), 100_000: (20, 5_000), 1_000_000: (100, 10_000)}
 
 
 def run_one(N: int, epochs: int, threads: int) -> dict[str, float]:
-    from phs_torch import DiagonalDissipation, PHSStructure, VariationalPHSModel, as_dataset, select_inducing_points
+    from phs_torch import DiagonalDissipation, PHSStructure, VariationalPHSModel, as_dataset
     from phs_torch.data import prepare_data
-    from phs_torch.models.initialization import initialize_from_data
     from phs_torch.systems import magnet_oscillator
     from phs_torch.training import fit_variational
     from phs_torch.windowed_derivatives import estimate_derivatives_windowed
@@ -59,9 +58,8 @@ def run_one(N: int, epochs: int, threads: int) -> dict[str, float]:
     t_windows = time.perf_counter() - start
 
     structure = PHSStructure(2, J=[[0.0, 1.0], [-1.0, 0.0]], R=DiagonalDissipation(2, [0.0, 1.0], [False, True]))
-    model = VariationalPHSModel(select_inducing_points(prepared.x, 256), structure)
+    model = VariationalPHSModel.from_data(prepared, structure, 256)
     dataset = as_dataset(prepared, structure)
-    initialize_from_data(model.covar_module, model.likelihood, prepared.x, dataset.tensors[1])
     start = time.perf_counter()
     result = fit_variational(model, dataset, epochs=epochs, batch_size=1024, lr=0.003, natural_lr=0.02,
                              warm_start_points=2000)

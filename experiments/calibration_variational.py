@@ -19,8 +19,6 @@ import torch
 
 from phs_torch import ExactPHSModel, VariationalPHSModel, as_dataset, fit_collapsed, fit_exact, prepare_data
 from phs_torch.bands import sample_rollout
-from phs_torch.models.initialization import initialize_from_data
-from phs_torch.models.variational import select_inducing_points
 from phs_torch.systems import magnet_oscillator, magnet_training_data
 
 from magnet_oscillator import magnet_structure  # noqa: E402  (same folder)
@@ -36,11 +34,8 @@ def fitted(kind: str, seed: int, num_inducing: int):
         fit_exact(model)
         return model
     structure = magnet_structure()
-    model = VariationalPHSModel(select_inducing_points(data.x, num_inducing, seed=seed), structure,
-                                learn_inducing_locations=False)
-    dataset = as_dataset(data, structure)
-    initialize_from_data(model.covar_module, model.likelihood, data.x, dataset.tensors[1])
-    fit_collapsed(model, dataset)
+    model = VariationalPHSModel.from_data(data, structure, num_inducing, seed=seed, learn_inducing_locations=False)
+    fit_collapsed(model, as_dataset(data, structure))
     return model
 
 

@@ -24,8 +24,7 @@ import torch
 
 from phs_torch import ExactPHSModel, fit_exact, prepare_data
 from phs_torch.data import PHSData, as_dataset
-from phs_torch.models.initialization import initialize_from_data
-from phs_torch.models.variational import VariationalPHSModel, select_inducing_points
+from phs_torch.models.variational import VariationalPHSModel
 from phs_torch.systems import magnet_hamiltonian, magnet_oscillator, magnet_training_data, simulate
 from phs_torch.training import fit_collapsed, fit_variational
 
@@ -54,11 +53,8 @@ def evaluate(model, grid, t_test, x_true) -> dict[str, float]:
 
 def variational_model(data: PHSData, num_inducing: int, seed: int = 0):
     structure = magnet_structure()
-    model = VariationalPHSModel(select_inducing_points(data.x, num_inducing, seed=seed), structure,
-                                learn_inducing_locations=False)
-    dataset = as_dataset(data, structure)
-    initialize_from_data(model.covar_module, model.likelihood, data.x, dataset.tensors[1])
-    return model, dataset
+    model = VariationalPHSModel.from_data(data, structure, num_inducing, seed=seed, learn_inducing_locations=False)
+    return model, as_dataset(data, structure)
 
 
 def main() -> None:

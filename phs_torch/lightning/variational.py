@@ -27,8 +27,7 @@ from torch import Tensor
 
 from ..config import ConfigError
 from ..data import PHSData
-from ..models.initialization import initialize_from_data
-from ..models.variational import VariationalPHSModel, select_inducing_points
+from ..models.variational import VariationalPHSModel
 from ..training.collapsed import collapsed_warm_start
 from ..training.variational import variational_elbo_loss
 from .base import PHSLightningModule
@@ -88,23 +87,15 @@ class VariationalPHSLightningModule(PHSLightningModule):
         self.num_data: int | None = None  # training points N (the ELBO's num_data is N n)
 
     # ------------------------------------------------------------------ model
-    def _new_model(self, Z: Tensor) -> VariationalPHSModel:
+    def _model_options(self) -> dict[str, Any]:
         hp = self.hparams
-        return VariationalPHSModel(
-            Z,
-            self.new_structure(),
-            learn_inducing_locations=hp.learn_inducing_locations,
-            variational_distribution=hp.variational_distribution,
-        )
+        return {"learn_inducing_locations": hp.learn_inducing_locations, "variational_distribution": hp.variational_distribution}
 
     def build_model(self, data: PHSData) -> VariationalPHSModel:
         hp = self.hparams
         self.num_data = data.num_points
-        model = self._new_model(select_inducing_points(data.x, hp.num_inducing, seed=hp.inducing_seed))
-        with torch.no_grad():
-            y = data.dx - model.structure.input_term(data.x, data.u)
-        initialize_from_data(model.covar_module, model.likelihood, data.x, y)
-        return model
+        return VariationalPHSModel.from_data(data, self.new_structure(), hp.num_inducing, seed=hp.inducing_seed,
+                                             **self._model_options())
 
     def initial_fit(self, data: PHSData) -> None:
         """The collapsed warm start (``warm_start_points``), on the model's device."""
@@ -127,7 +118,7 @@ class VariationalPHSLightningModule(PHSLightningModule):
         self.num_data = int(payload["num_data"])
         if self.model is None:  # a skeleton; load_state_dict then sets every value
             Z = torch.zeros(int(payload["num_inducing"]), self.structure_spec["n"], dtype=torch.float64)
-            self.model = self._new_model(Z)
+            self.model = VariationalPHSModel(Z, self.new_structure(), **self._model_options())
 
     # ------------------------------------------------------------------ training
     def _mll(self) -> gpytorch.mlls.VariationalELBO:

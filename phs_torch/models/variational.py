@@ -25,7 +25,7 @@ term is averaged over the B n outputs of the flattened, point-major distribution
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import gpytorch
 import torch
@@ -42,7 +42,11 @@ from .._validation import DEFAULT_DTYPE, check_states
 from ..kernels import PHSKernel
 from ..likelihoods import KnownNoiseGaussianLikelihood
 from ..structure import PHSStructure
+from .initialization import initialize_from_data
 from .posterior import CrossKind, PHSPredictive
+
+if TYPE_CHECKING:
+    from ..data import PHSData
 
 __all__ = ["HamiltonianInducingStrategy", "VariationalPHSModel", "select_inducing_points"]
 
@@ -149,6 +153,19 @@ class VariationalPHSModel(PHSPredictive, gpytorch.models.ApproximateGP):
         self.likelihood = likelihood
         self.to(DEFAULT_DTYPE)
         self._cache: tuple[Tensor, Tensor, Tensor] | None = None
+
+    @classmethod
+    def from_data(cls, data: "PHSData", structure: PHSStructure, num_inducing: int, *, seed: int = 0,
+                  **kwargs: Any) -> "VariationalPHSModel":
+        """A model on :func:`phs_torch.data.prepare_data` output: ``num_inducing`` k-means inducing
+        points of the states (:func:`select_inducing_points`, ``seed``) and data-scaled initial
+        hyperparameters (:func:`~phs_torch.models.initialization.initialize_from_data`); ``kwargs``
+        go to the constructor. Train it on :func:`phs_torch.data.as_dataset` of the same data."""
+        model = cls(select_inducing_points(data.x, num_inducing, seed=seed), structure, **kwargs)
+        with torch.no_grad():
+            y = data.dx - model.structure.input_term(data.x, data.u)
+        initialize_from_data(model.covar_module, model.likelihood, data.x, y)
+        return model
 
     @property
     def uses_natural_gradients(self) -> bool:
