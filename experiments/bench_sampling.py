@@ -29,9 +29,10 @@ from phs_torch.bands import sample_rollout
 from phs_torch.data import prepare_data
 from phs_torch.models import ExactPHSModel
 from phs_torch.sampling import sample_hamiltonians
-from phs_torch.structure import DiagonalDissipation, PHSStructure, SkewSymmetricMatrix
 from phs_torch.systems import magnet_input, magnet_training_data
 from phs_torch.training import fit_exact
+
+from magnet_oscillator import magnet_structure  # noqa: E402  (same folder)
 
 
 def peak_rss_mb() -> float:
@@ -41,11 +42,7 @@ def peak_rss_mb() -> float:
 def fitted_model(seed: int = 0) -> ExactPHSModel:
     train = magnet_training_data(num_points=501, seed=seed)
     data = prepare_data(train.t, train.x, u=magnet_input)
-    structure = PHSStructure(
-        2, J=SkewSymmetricMatrix(2, [1.0]), R=DiagonalDissipation(2, [0.0, 1.0], [False, True]),
-        G=torch.tensor([[0.0], [1.0]], dtype=torch.float64),
-    )
-    model = ExactPHSModel.from_data(data, structure)
+    model = ExactPHSModel.from_data(data, magnet_structure())
     fit_exact(model)
     return model.eval()
 

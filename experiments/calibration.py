@@ -41,9 +41,10 @@ from phs_torch.bands import TrajectoryBands, sample_rollout, smoothing_autocorre
 from phs_torch.data import prepare_data
 from phs_torch.models import ExactPHSModel
 from phs_torch.sampling import sample_hamiltonians
-from phs_torch.structure import DiagonalDissipation, PHSStructure, SkewSymmetricMatrix
 from phs_torch.systems import magnet_input, magnet_oscillator, magnet_training_data
 from phs_torch.training import fit_exact
+
+from magnet_oscillator import magnet_structure  # noqa: E402  (same folder)
 
 FIGURES = Path(__file__).resolve().parent / "figures"
 REPORT_LEVELS = (0.5, 0.8, 0.9, 0.95)
@@ -83,16 +84,6 @@ CONFIGS = {
         Config("calibrated quadrature", True, "smoothed", False, "iat", 2048, "quadrature"),
     )
 }
-
-
-def magnet_structure() -> PHSStructure:
-    """J = [[0, 1], [-1, 0]] known, R = diag(0, r) with r learned (initial 1), G = [0, 1]^T."""
-    return PHSStructure(
-        2,
-        J=SkewSymmetricMatrix(2, [1.0]),
-        R=DiagonalDissipation(2, [0.0, 1.0], [False, True]),
-        G=torch.tensor([[0.0], [1.0]], dtype=torch.float64),
-    )
 
 
 def fit_model(seed: int, config: Config, cache: dict) -> tuple[ExactPHSModel, float, float]:
