@@ -28,7 +28,10 @@ Recipes:
   Matern-5/2), ``identify-cdd`` (derivative covariance without the errors-in-variables terms),
   ``identify-diag`` (marginal derivative variances only), ``identify-given`` (the case's start instead
   of the polynomial pre-fit), ``identify-noiter`` (the pre-fit's Jacobian in the noise),
-  ``identify-point`` (bands with point J/R instead of their Laplace approximation).
+  ``identify-point`` (bands with point J/R instead of their Laplace approximation);
+* explicit polynomial basis functions of H (``identify(basis_degree=d)``, Rasmussen & Williams 2006,
+  Sec. 2.7): ``identify-basis2`` and ``identify-basis4`` (vague weights, variance 1e4 in standardised
+  units), ``identify-basis4-learned`` (one weight variance per degree, by the marginal likelihood).
 
     python experiments/generalisation.py --recipes previous --seeds 0 1 2 3 4 --plain --json out.json
     python experiments/generalisation.py --systems pendulum rlc --seeds 0 --samples 32
@@ -193,6 +196,11 @@ RECIPES: dict[str, Callable[[Case, list, int], Fitted]] = {
     "identify-given": lambda c, tr, s: recipe_identify(c, tr, s, {"start": "given"}),
     "identify-noiter": lambda c, tr, s: recipe_identify(c, tr, s, {"iterate": False}),
     "identify-point": lambda c, tr, s: recipe_identify(c, tr, s, posterior=None),
+    # explicit polynomial basis functions of H (vague weights; learned weight variances per degree)
+    "identify-basis2": lambda c, tr, s: recipe_identify(c, tr, s, {"basis_degree": 2}),
+    "identify-basis4": lambda c, tr, s: recipe_identify(c, tr, s, {"basis_degree": 4}),
+    "identify-basis4-learned": lambda c, tr, s: recipe_identify(c, tr, s, {"basis_degree": 4, "basis_variance": 1.0,
+                                                                            "learn_basis_variance": True}),
 }
 
 

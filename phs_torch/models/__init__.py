@@ -3,7 +3,14 @@
 from .exact import ExactPHSModel
 from .hyperparameters import hyperparameter_values
 from .inducing import HamiltonianInducingStrategy, select_inducing_points
-from .mean import HamiltonianMean, KineticEnergy, ModuleMean, as_hamiltonian_mean
+from .mean import (
+    HamiltonianMean,
+    KineticEnergy,
+    ModuleMean,
+    PolynomialMean,
+    as_hamiltonian_mean,
+)
+from .polynomial import PolynomialBasis
 from .posterior import PHSPredictive
 from .start import linear_start
 from .variational import VariationalPHSModel
@@ -15,6 +22,8 @@ __all__ = [
     "KineticEnergy",
     "ModuleMean",
     "PHSPredictive",
+    "PolynomialBasis",
+    "PolynomialMean",
     "VariationalPHSModel",
     "as_hamiltonian_mean",
     "hyperparameter_values",

@@ -24,8 +24,9 @@ from torch import Tensor, nn
 
 from ..structure import PHSStructure
 from ..validation import check_int
+from .polynomial import PolynomialBasis
 
-__all__ = ["HamiltonianMean", "KineticEnergy", "ModuleMean", "as_hamiltonian_mean", "mean_drift"]
+__all__ = ["HamiltonianMean", "KineticEnergy", "ModuleMean", "PolynomialMean", "as_hamiltonian_mean", "mean_drift"]
 
 
 class HamiltonianMean(nn.Module):
@@ -99,6 +100,58 @@ class ModuleMean(HamiltonianMean):
         return self.module(x)
 
 
+class PolynomialMean(HamiltonianMean):
+    r""":math:`m(x) = \phi(x)^\top \bar\beta`: explicit polynomial basis functions of H at their posterior mean.
+
+    With :math:`H = \phi(x)^\top \beta + f(x)`, :math:`\beta \sim \mathcal N(0, b^2 I)`, f a GP (Rasmussen &
+    Williams 2006, Sec. 2.7), the posterior of the weights is :math:`\mathcal N(\bar\beta, C)` and the GP
+    part, given :math:`\beta`, is the usual posterior with targets :math:`y - \Phi \beta`. So the model
+    keeps :math:`\bar\beta` as its prior mean (its predictions are conditional on :math:`\bar\beta`), and
+    the samples draw :math:`\beta_s \sim \mathcal N(\bar\beta, C)` (``weight_covariance``) and condition
+    their GP part on it: an exact draw of the joint posterior, whose spread grows with the polynomial
+    outside the training states (:func:`~phs_torch.training.condition_on_basis` builds it).
+
+    Args:
+        basis: the :class:`~phs_torch.models.polynomial.PolynomialBasis` (K features).
+        weights: ``(K,)`` the posterior mean :math:`\bar\beta`.
+        weight_covariance: ``(K, K)`` their posterior covariance C, or None (a fixed polynomial mean).
+    """
+
+    def __init__(self, basis: PolynomialBasis, weights: Any, weight_covariance: Any = None) -> None:
+        super().__init__()
+        self.n = basis.n
+        self.basis = basis
+        K = basis.num_features
+        weights = torch.as_tensor(weights, dtype=torch.float64).reshape(-1)
+        if weights.numel() != K or not bool(torch.isfinite(weights).all()):
+            raise ValueError(f"`weights` must be {K} finite numbers (one per monomial); got shape {tuple(weights.shape)}")
+        self.register_buffer("weights", weights.clone())
+        if weight_covariance is not None:
+            weight_covariance = torch.as_tensor(weight_covariance, dtype=torch.float64)
+            if weight_covariance.shape != (K, K) or not bool(torch.isfinite(weight_covariance).all()):
+                raise ValueError(f"`weight_covariance` must be a finite ({K}, {K}) matrix; got shape {tuple(weight_covariance.shape)}")
+            weight_covariance = weight_covariance.clone()
+        self.register_buffer("weight_covariance", weight_covariance)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.basis.features(x) @ self.weights.to(x)
+
+    def gradient(self, x: Tensor) -> Tensor:
+        return (self.basis.gradients(x) * self.weights.to(x).unsqueeze(-1)).sum(-2)
+
+    def spec(self) -> dict[str, Any]:
+        cov = self.weight_covariance
+        return {"type": "polynomial", "n": self.n, **self.basis.spec(), "weights": self.weights.tolist(),
+                "weight_covariance": None if cov is None else cov.tolist()}
+
+    def extra_repr(self) -> str:
+        return f"n={self.n}, degree={self.basis.degree}, weights={self.weights.numel()}"
+
+
+_SPEC_FIELDS = {"kinetic": {"type", "n", "velocity"},
+                "polynomial": {"type", "n", "center", "scale", "degree", "weights", "weight_covariance"}}
+
+
 def as_hamiltonian_mean(value: Any, n: int) -> HamiltonianMean | None:
     """None, a :class:`HamiltonianMean`, any module ``(..., n) -> (...)`` (wrapped in :class:`ModuleMean`) or a
     spec ``{type: kinetic, velocity: [...]}`` (``n`` optional) -> the mean (or None)."""
@@ -110,13 +163,22 @@ def as_hamiltonian_mean(value: Any, n: int) -> HamiltonianMean | None:
         return ModuleMean(value, n)
     if isinstance(value, Mapping):
         kind = value.get("type")
-        if kind != "kinetic":
-            raise ValueError(f"`hamiltonian_mean`: unknown type {kind!r} (known: 'kinetic')")
-        unknown = set(value) - {"type", "n", "velocity"}
+        if kind not in _SPEC_FIELDS:
+            raise ValueError(f"`hamiltonian_mean`: unknown type {kind!r} (known: {sorted(_SPEC_FIELDS)})")
+        unknown = set(value) - _SPEC_FIELDS[kind]
         if unknown:
-            raise ValueError(f"`hamiltonian_mean`: unknown field(s) {sorted(unknown)} for type 'kinetic' (n, velocity)")
+            raise ValueError(f"`hamiltonian_mean`: unknown field(s) {sorted(unknown)} for type {kind!r} "
+                             f"({', '.join(sorted(_SPEC_FIELDS[kind] - {'type'}))})")
         if value.get("n", n) != n:
             raise ValueError(f"`hamiltonian_mean` is for n = {value['n']} states; the structure has n = {n}")
+        if kind == "polynomial":
+            missing = {"center", "scale", "degree", "weights"} - set(value)
+            if missing:
+                raise ValueError(f"`hamiltonian_mean`: type 'polynomial' needs the field(s) {sorted(missing)}")
+            basis = PolynomialBasis(value["center"], value["scale"], value["degree"])
+            if basis.n != n:
+                raise ValueError(f"`hamiltonian_mean`: the polynomial basis is for n = {basis.n} states; the structure has n = {n}")
+            return PolynomialMean(basis, value["weights"], value.get("weight_covariance"))
         return KineticEnergy(n, value.get("velocity", ()))
     raise TypeError(f"`hamiltonian_mean` must be None, an nn.Module or a spec dict; got {type(value).__name__}")
 

@@ -3,16 +3,19 @@ update paths, drawn from the exact or the sparse model, as differentiable functi
 
 from .draw import DEFAULT_NUM_FEATURES, draw_paths, sample_hamiltonians
 from .fourier import FourierPrior
+from .mean import BasisWeightPath, MeanPath
 from .paths import GradientMethod, HamiltonianSamples, SampleVectorField
 from .updates import DerivativeDataUpdate, InducingValueUpdate, UpdatePath
 
 __all__ = [
     "DEFAULT_NUM_FEATURES",
+    "BasisWeightPath",
     "DerivativeDataUpdate",
     "FourierPrior",
     "GradientMethod",
     "HamiltonianSamples",
     "InducingValueUpdate",
+    "MeanPath",
     "SampleVectorField",
     "UpdatePath",
     "draw_paths",

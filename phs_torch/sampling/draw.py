@@ -19,14 +19,14 @@ from linear_operator.utils.cholesky import psd_safe_cholesky
 from torch import Tensor
 
 from ..kernels import to_point_major
-from ..models import ExactPHSModel, VariationalPHSModel
+from ..models import ExactPHSModel, PolynomialMean, VariationalPHSModel
 from ..rng import generator, randn
 from ..settings import exact_computations
 from ..structure import PHSStructure
 from ..training import StructurePosterior, laplace_structure
 from ..validation import check_int
 from .fourier import FourierPrior
-from .mean import MeanPath
+from .mean import BasisWeightPath, MeanPath
 from .paths import HamiltonianSamples
 from .updates import DerivativeDataUpdate, InducingValueUpdate
 
@@ -107,6 +107,17 @@ def _mean_path(model: ExactPHSModel | VariationalPHSModel) -> MeanPath | None:
     return None if mean is None else MeanPath(copy.deepcopy(mean))
 
 
+def _basis_weight_draws(model: ExactPHSModel, S: int, gen: torch.Generator | None) -> BasisWeightPath | None:
+    r"""The offsets :math:`\beta_s - \bar\beta \sim \mathcal N(0, C)` ``(S, K)`` of a polynomial mean with a
+    weight covariance C, as a path (None for any other mean)."""
+    mean = model.hamiltonian_mean
+    if not isinstance(mean, PolynomialMean) or mean.weight_covariance is None:
+        return None
+    C = mean.weight_covariance
+    offsets = randn((S, C.shape[0]), gen, C) @ psd_safe_cholesky(C).T
+    return BasisWeightPath(copy.deepcopy(mean.basis), offsets)
+
+
 def _noise_covariance(model: ExactPHSModel) -> Tensor:
     r"""The observation-noise covariance :math:`\Sigma` ``(N n, N n)`` of the model's likelihood."""
     size = model.train_targets.shape[-1]
@@ -179,6 +190,10 @@ def _draw_exact(model: ExactPHSModel, S: int, F: int, frequencies: str, gen: tor
             gm = model.hamiltonian_mean.gradient(X).unsqueeze(-1)  # (N, n, 1)
             y = y + ((structure.interconnection() - A_train) @ gm).squeeze(-1).reshape(S, N * n)
         resid = y - (A_train @ grad0.unsqueeze(-1)).squeeze(-1).reshape(S, N * n) - eps
+        extra = _basis_weight_draws(model, S, gen)
+        if extra is not None:  # beta_s = beta_bar + delta_s: each path's targets y - Phi_s delta_s
+            grad_basis = torch.einsum("bkj,sk->sbj", extra.basis.gradients(X), extra.offsets)  # (S, N, n)
+            resid = resid - (A_train @ grad_basis.unsqueeze(-1)).squeeze(-1).reshape(S, N * n)
         if posterior is None:
             L, _ = model.posterior_cache()
             v = torch.cholesky_solve(resid.T, L).T.reshape(S, N, n)
@@ -192,7 +207,8 @@ def _draw_exact(model: ExactPHSModel, S: int, F: int, frequencies: str, gen: tor
             v = torch.stack(vs).reshape(S, N, n)
         weights = (A_train.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1) * inv_lam  # Lambda^{-1} A^T v: (S, N, n)
     update = DerivativeDataUpdate(X.clone(), weights, inv_lam.clone(), outputscale.clone())
-    return HamiltonianSamples(prior, [update], struct_copy, skew, dissipation, _mean_path(model))
+    paths = [update] if extra is None else [update, extra]
+    return HamiltonianSamples(prior, paths, struct_copy, skew, dissipation, _mean_path(model))
 
 
 @draw_paths.register

@@ -19,7 +19,7 @@ from torch import Tensor, nn
 from ..dynamics import InputSignal, as_input_signal
 from ..structure import PHSStructure
 from .fourier import FourierPrior
-from .mean import MeanPath
+from .mean import BasisWeightPath, MeanPath
 from .updates import UpdatePath
 
 __all__ = ["GradientMethod", "HamiltonianSamples", "SampleVectorField"]
@@ -58,7 +58,8 @@ class HamiltonianSamples(nn.Module):
 
     Args:
         prior: the prior paths.
-        updates: the update paths (one per kind of data).
+        updates: the update paths (one per kind of data), and the per-sample weights of a polynomial mean
+            (:class:`~phs_torch.sampling.mean.BasisWeightPath`) when it has a weight posterior.
         structure: a frozen copy of the model's structure (G, and J(x), R(x) when state-dependent).
         skew, dissipation: ``(S, n, n)`` J_s and R_s of a constant structure (one per sample, e.g.
             drawn from a Laplace approximation), None for a state-dependent one.
@@ -71,7 +72,7 @@ class HamiltonianSamples(nn.Module):
         * ``samples.gradient(x)``: per-sample states ``(S, ..., n)`` -> :math:`\nabla H_s` ``(S, ..., n)``.
     """
 
-    def __init__(self, prior: FourierPrior, updates: Sequence[UpdatePath], structure: PHSStructure,
+    def __init__(self, prior: FourierPrior, updates: Sequence[UpdatePath | BasisWeightPath], structure: PHSStructure,
                  skew: Tensor | None, dissipation: Tensor | None, mean: MeanPath | None = None) -> None:
         super().__init__()
         self.prior_path = prior

@@ -64,6 +64,7 @@ def fit_exact(
     progress: Callable[[int, float], None] | None = None,
     check_bounds: bool = True,
     start: Literal["given", "prefit"] = "prefit",
+    objective: Callable[[ExactPHSModel], Tensor] | None = None,
 ) -> FitResult:
     """Fit the hyperparameters and the learnable J/R entries of ``model`` by the exact MLL.
 
@@ -84,6 +85,8 @@ def fit_exact(
             also warns about entries the data do not identify); ``"given"``: the structure's current
             values. Chosen on the generalisation suite: from the given starts a damping collapsed to its
             bound in 11 of 40 fits, from the pre-fit in none; on the magnet both reach the same optimum.
+        objective: the loss to minimise, ``objective(model) -> ()`` in training mode (default
+            :func:`exact_mll_loss`; e.g. :func:`~phs_torch.training.basis.basis_marginal_loss` with a basis).
 
     Returns:
         :class:`FitResult` of the best start. The model is left in eval mode.
@@ -103,10 +106,11 @@ def fit_exact(
     if starts:
         result = best_of_starts(model, starts, lambda m: fit_exact(m, optimizer=optimizer, max_iter=max_iter, lr=lr,
                                                                    tolerance=tolerance, progress=progress,
-                                                                   check_bounds=False, start="given"))
+                                                                   check_bounds=False, start="given", objective=objective))
         if check_bounds:
             warn_at_bounds(model.structure)
         return result
+    loss_of = exact_mll_loss if objective is None else objective
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
     losses: list[float] = []
@@ -116,7 +120,7 @@ def fit_exact(
     def closure() -> Tensor:
         opt.zero_grad()
         try:
-            loss = exact_mll_loss(model)
+            loss = loss_of(model)
         except (NanError, FloatingPointError) as err:  # NaN hyperparameters or kernel entries: not a gpytorch stack trace
             raise FloatingPointError("the marginal likelihood became non-finite (NaN kernel matrix); check the data scale") from err
         except NotPSDError as err:  # K_y lost positive definiteness (e.g. a noise driven to its floor)
@@ -153,6 +157,6 @@ def fit_exact(
     if check_bounds:
         warn_at_bounds(model.structure)
     with torch.no_grad():
-        final = float(exact_mll_loss(model.train()))
+        final = float(loss_of(model.train()))
     model.eval()
     return FitResult(loss=final, losses=losses, evaluations=len(losses), seconds=time.perf_counter() - start)

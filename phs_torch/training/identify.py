@@ -35,7 +35,7 @@ from ..derivatives import (
     se_joint,
 )
 from ..dynamics import InputSignal
-from ..models import ExactPHSModel
+from ..models import ExactPHSModel, PolynomialBasis
 from ..noise import DenseNoiseGaussianLikelihood, errors_in_variables_covariance
 from ..structure import (
     PHSStructure,
@@ -44,7 +44,8 @@ from ..structure import (
     entry_labels,
     standardisation_from_data,
 )
-from ..validation import check_int
+from ..validation import check_int, check_positive
+from .basis import BasisPrior, basis_marginal_loss, condition_on_basis
 from .exact import fit_exact
 from .prefit import field_jacobian, prefit_structure, structure_parameters
 
@@ -98,7 +99,8 @@ NoiseModel = Literal["errors_in_variables", "derivatives", "diagonal"]
 def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: int = 4, coarse_points: int = 150,
              max_iter: int = 200, tolerance: float = 1e-9, warn_rel_std: float = 0.25, disagreement: float = 3.0,
              time_kernel: TimeKernel = "matern52", noise: NoiseModel = "errors_in_variables", start: Literal["prefit", "given"] = "prefit",
-             iterate: bool = True) -> Identification:
+             iterate: bool = True, basis_degree: int | None = None, basis_variance: float = 1e4,
+             learn_basis_variance: bool = False) -> Identification:
     """Identify H and the learnable entries of ``structure`` from trajectories (see the module doc).
 
     Args:
@@ -120,6 +122,16 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         start: ``"prefit"`` (the polynomial-H pre-fit sets the learnable entries) or ``"given"`` (the
             structure's own values; the pre-fit still runs for its warnings and Jacobian).
         iterate: take the noise's Jacobian from the first GP fit (True) or from the pre-fit (False).
+        basis_degree: None (default): H is the GP alone. An integer d: H is a polynomial of degree d with
+            Gaussian weights plus the GP (:mod:`~phs_torch.training.basis`, Rasmussen & Williams 2006,
+            Sec. 2.7); both fits maximise its marginal likelihood and the samples draw the weights from
+            their posterior, so the bands widen like the polynomial outside the training states. For
+            polynomial energies (springs, Duffing-type stiffness); on bounded or periodic potentials
+            (a pendulum) the extrapolated polynomial can be unbounded below and trajectories diverge
+            (measured on the generalisation suite, README).
+        basis_variance: the prior variance of the basis weights (standardised units; default 1e4, the
+            vague limit): their value, or the start of the learned ones with ``learn_basis_variance``
+            (one per degree, by the marginal likelihood).
     """
     began = time.perf_counter()
     coarse_points = check_int(coarse_points, "coarse_points", minimum=10)
@@ -129,6 +141,9 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         raise ValueError(f"`noise` must be 'errors_in_variables', 'derivatives' or 'diagonal'; got {noise!r}")
     if start not in ("prefit", "given"):
         raise ValueError(f"`start` must be 'prefit' or 'given'; got {start!r}")
+    if basis_degree is not None:
+        basis_degree = check_int(basis_degree, "basis_degree")
+    basis_variance = check_positive(basis_variance, "basis_variance")
     U = _stacked_inputs(t, u, structure.m)  # checked before the (seconds-long) derivative estimation
     info: dict[str, Any] = {}
     with warnings.catch_warnings(record=True) as caught:
@@ -172,17 +187,32 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
                 model.likelihood.noise = 1e-2 * Sigma.diagonal().mean()
             return model
 
+        prior = None
+        if basis_degree is not None:
+            prior = BasisPrior(PolynomialBasis(X.mean(0), X.std(0), basis_degree).to(X.device), basis_variance, learn_basis_variance)
+        objective = None if prior is None else (lambda m: basis_marginal_loss(m, prior))
         jacobian = prefit.jacobian
         evaluations = 0
         first = build(jacobian, _thinned_rows(estimate, coarse_points) if X.shape[0] > coarse_points else None)
-        evaluations += fit_exact(first, max_iter=max_iter, tolerance=tolerance, check_bounds=False, start="given").evaluations
+        if prior is not None:  # its variances are trained with the model's hyperparameters
+            first.basis_prior = prior
+        evaluations += fit_exact(first, max_iter=max_iter, tolerance=tolerance, check_bounds=False, start="given",
+                                 objective=objective).evaluations
         state = {k: v for k, v in first.state_dict().items() if "fixed_covariance" not in k}
         if iterate:
+            if prior is not None:
+                condition_on_basis(first, prior)
             jacobian = field_jacobian(first.drift, X)
         del first
         model = build(jacobian)
+        if prior is not None:
+            model.basis_prior = prior
         model.load_state_dict(state, strict=False)
-        fit = fit_exact(model, max_iter=max_iter, tolerance=tolerance, start="given")
+        fit = fit_exact(model, max_iter=max_iter, tolerance=tolerance, start="given", objective=objective)
+        if prior is not None:
+            condition_on_basis(model, prior)
+            del model.basis_prior  # the fitted variances live on in the weights' posterior covariance
+            info["basis_variances"] = prior.variances().detach().tolist()
         info.update(evaluations=evaluations + fit.evaluations, loss=fit.loss, t_prefit=prefit.seconds)
         messages += _disagreements(structure, prefit_values, disagreement)  # (fit_exact warned about bounds)
     messages = [str(w.message) for w in caught] + messages
