@@ -31,7 +31,9 @@ Recipes:
   ``identify-point`` (bands with point J/R instead of their Laplace approximation);
 * explicit polynomial basis functions of H (``identify(basis_degree=d)``, Rasmussen & Williams 2006,
   Sec. 2.7): ``identify-basis2`` and ``identify-basis4`` (vague weights, variance 1e4 in standardised
-  units), ``identify-basis4-learned`` (one weight variance per degree, by the marginal likelihood).
+  units), ``identify-basis4-learned`` (one weight variance per degree, by the marginal likelihood);
+* ``identify-hypermix``: ``identify`` with bands from a Laplace mixture over all hyperparameters
+  (:mod:`hyper_mixture`: 8 draws of the kernel, noise and J/R parameters, 8 paths each).
 
     python experiments/generalisation.py --recipes previous --seeds 0 1 2 3 4 --plain --json out.json
     python experiments/generalisation.py --systems pendulum rlc --seeds 0 --samples 32
@@ -175,8 +177,36 @@ def recipe_identify(case: Case, trajs, seed: int, options: dict | None = None, p
         with torch.no_grad():
             return sample_identified(ident, x0, t, u, num_samples=S, seed=seed, structure_posterior=posterior)
 
-    return Fitted(_entries(case, structure), H, roll, None if sample_identified is None else sample, float(ident.seconds),
+    entries = _entries(case, structure)
+    try:  # the Laplace standard error of each learned entry, matched to the case's names by value
+        se = {round(v, 12): e for v, e in ident.entry_standard_errors().values()}
+        info["entry_se"] = {k: se[round(v, 12)] for k, v in entries.items() if round(v, 12) in se}
+    except ValueError as err:
+        info["entry_se_error"] = str(err)
+    info["identification"] = ident  # for recipes that sample otherwise (dropped before the results are saved)
+    return Fitted(entries, H, roll, None if sample_identified is None else sample, float(ident.seconds),
                   list(ident.warnings), info)
+
+
+def recipe_identify_hypermix(case: Case, trajs, seed: int) -> Fitted:
+    """``identify`` with bands from a Laplace mixture over all hyperparameters (:mod:`hyper_mixture`)."""
+    from hyper_mixture import mixture_samples
+
+    from phs_torch.bands import sample_rollout
+
+    fitted = recipe_identify(case, trajs, seed)
+    ident = fitted.info.pop("identification")
+    st, cache = ident.standardisation, {}
+
+    def sample(x0: Tensor, t: Tensor, u, S: int, seed: int) -> Tensor:
+        if (S, seed) not in cache:
+            cache[(S, seed)] = mixture_samples(ident.model, S, seed=seed, num_features=NUM_FEATURES)
+        out = [sample_rollout(paths, st.states(x0), t / st.T, ident.model_input(u), energy=None, rtol=1e-5,
+                              atol=1e-7).trajectories[:, :, 0] for paths in cache[(S, seed)]]
+        return st.data_states(torch.cat(out, 1))
+
+    fitted.sample = sample
+    return fitted
 
 
 def recipe_plain(case: Case, trajs, seed: int) -> Fitted:
@@ -196,6 +226,7 @@ RECIPES: dict[str, Callable[[Case, list, int], Fitted]] = {
     "identify-given": lambda c, tr, s: recipe_identify(c, tr, s, {"start": "given"}),
     "identify-noiter": lambda c, tr, s: recipe_identify(c, tr, s, {"iterate": False}),
     "identify-point": lambda c, tr, s: recipe_identify(c, tr, s, posterior=None),
+    "identify-hypermix": recipe_identify_hypermix,
     # explicit polynomial basis functions of H (vague weights; learned weight variances per degree)
     "identify-basis2": lambda c, tr, s: recipe_identify(c, tr, s, {"basis_degree": 2}),
     "identify-basis4": lambda c, tr, s: recipe_identify(c, tr, s, {"basis_degree": 4}),
@@ -319,8 +350,11 @@ def quantile_bands(traj: Tensor, levels=LEVELS) -> tuple[Tensor, Tensor]:
 def evaluate(case: Case, fitted: Fitted, samples: int, seed: int, cache: dict) -> dict:
     """All metrics of one fitted model (see the module doc)."""
     scale = cache["state_std"]
-    out: dict = {"entries": fitted.entries, "seconds": fitted.seconds, "warnings": fitted.warnings, "info": fitted.info}
+    info = {k: v for k, v in fitted.info.items() if k != "identification"}
+    out: dict = {"entries": fitted.entries, "seconds": fitted.seconds, "warnings": fitted.warnings, "info": info}
     out["entry_errors"] = {k: abs(v - case.true_entries[k]) / abs(case.true_entries[k]) for k, v in fitted.entries.items()}
+    se = info.get("entry_se", {})
+    out["entry_z"] = {k: abs(v - case.true_entries[k]) / se[k] for k, v in fitted.entries.items() if se.get(k, 0) > 0}
     t = case.test_times()
     for where in ("inside", "outside"):
         pts = cache[f"H_points_{where}"]
@@ -386,6 +420,9 @@ def summarise(results: dict, recipes: list[str]) -> None:
                         worst, which = e, k
             nwarn = sum(1 for run in runs if run["warnings"])
             line += f" | {rec}: {100 * worst:6.1f}% ({which}) warn {nwarn}/{len(runs)}"
+            zs = [z for run in runs for z in run.get("entry_z", {}).values()]
+            if zs:
+                line += f" |err|/se max {max(zs):.1f}, <= 2 in {sum(z <= 2 for z in zs)}/{len(zs)}"
         print(line)
     for where in ("inside", "outside"):
         print(f"\n=== {where}: H rel RMSE | traj nRMSE | coverage 50/80/90/95 | width95 (means over seeds; min 95 % cov over seeds)")

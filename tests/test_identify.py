@@ -238,3 +238,31 @@ def test_laplace_holds_an_entry_at_its_bound_and_approximates_the_others():
     assert float(post.covariance[1, 1]) == pytest.approx(float(laplace_structure(one).covariance[0, 0]), rel=1e-6)
     draws = post.sample(5, torch.Generator().manual_seed(0))
     assert torch.all(draws[:, 0] == post.mean[0]) and float(draws[:, 1].std()) > 0
+
+
+def test_entry_standard_errors_match_finite_differences_of_the_marginal_likelihood():
+    """se of R[2,2] = softplus'(raw) / sqrt(d^2 NLL / d raw^2), the curvature by central differences."""
+    from phs_torch.training import entry_standard_errors, exact_mll_loss
+
+    gen = torch.Generator().manual_seed(5)
+    x = torch.randn(40, 2, generator=gen, dtype=D64)
+    A = torch.tensor(J2, dtype=D64) - torch.diag(torch.tensor([0.0, 0.3], dtype=D64))
+    dx = x @ A.T + 0.05 * torch.randn(40, 2, generator=gen, dtype=D64)
+    model = ExactPHSModel(x, dx, PHSStructure(2, J=J2, R=DiagonalDissipation(2, [0.0, 0.5], [False, True])))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fit_exact(model)
+    (label, (value, se)), = entry_standard_errors(model).items()
+    raw = model.structure.R.entries.raw_learned
+    r0, h = float(raw), 1e-4
+
+    def total(r: float) -> float:
+        with torch.no_grad():
+            raw.fill_(r)
+            return float(exact_mll_loss(model.train())) * model.train_targets.numel()
+
+    curvature = (total(r0 + h) - 2 * total(r0) + total(r0 - h)) / h**2
+    total(r0)
+    assert label == "R[2,2]" and value == pytest.approx(float(model.structure.dissipation()[1, 1]))
+    assert se == pytest.approx(float(torch.sigmoid(torch.tensor(r0))) / math.sqrt(curvature), rel=1e-3)
+    assert 0 < se < 0.2 * value

@@ -6,7 +6,7 @@ from .collapsed import collapsed_bound, collapsed_warm_start, fit_collapsed, set
 from .bounds import AT_BOUND_RTOL, boundary_messages, warn_at_bounds
 from .exact import exact_mll_loss, fit_exact
 from .identify import Identification, identify
-from .laplace import StructurePosterior, laplace_structure
+from .laplace import StructurePosterior, entry_standard_errors, laplace_structure
 from .lbfgs import lbfgs
 from .multistart import best_of_starts
 from .prefit import PrefitResult, prefit_start, prefit_structure, structure_parameters
@@ -27,6 +27,7 @@ __all__ = [
     "boundary_messages",
     "collapsed_bound",
     "collapsed_warm_start",
+    "entry_standard_errors",
     "exact_mll_loss",
     "fit_collapsed",
     "fit_exact",

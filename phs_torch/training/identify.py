@@ -47,6 +47,7 @@ from ..structure import (
 from ..validation import check_int, check_positive
 from .basis import BasisPrior, basis_marginal_loss, condition_on_basis
 from .exact import fit_exact
+from .laplace import entry_standard_errors
 from .prefit import field_jacobian, prefit_structure, structure_parameters
 
 __all__ = ["Identification", "identify"]
@@ -70,6 +71,11 @@ class Identification:
         """Posterior-mean H at ``x (M, n)`` in the data's units (up to an additive constant): ``(M,)``."""
         with torch.no_grad():
             return self.standardisation.c * self.model.predict_hamiltonian(self.standardisation.states(x))
+
+    def entry_standard_errors(self) -> dict[str, tuple[float, float]]:
+        """``{entry: (value, standard error)}`` of the learned J/R/G entries in the data's units, from the Laplace
+        approximation of the marginal likelihood (:func:`~phs_torch.training.entry_standard_errors`)."""
+        return entry_standard_errors(self.model)
 
     def model_input(self, u: InputSignal) -> InputSignal:
         """An input signal of the data's time as the model's (standardised-time) signal."""

@@ -15,11 +15,12 @@ from torch import Tensor
 
 from ..models import ExactPHSModel
 from ..rng import randn
-from ..structure import PHSStructure
+from ..structure import PHSStructure, entry_labels
 from .bounds import at_bound_mask
 from .exact import exact_mll_loss
+from .prefit import structure_parameters
 
-__all__ = ["StructurePosterior", "laplace_structure"]
+__all__ = ["StructurePosterior", "entry_standard_errors", "laplace_structure"]
 
 
 @dataclass
@@ -86,31 +87,8 @@ def laplace_structure(model: ExactPHSModel) -> StructurePosterior:
     structure = model.structure
     if not structure.is_constant:
         raise ValueError("`laplace_structure` supports constant J/R structures only")
-    named = [(name, p) for name, p in structure.named_parameters() if p.requires_grad and p.numel()]
-    if not named:
-        raise ValueError("the structure has no learnable J/R entries: nothing to put a Laplace approximation on")
+    named, hess, idx = _structure_hessian(model)
     params = [p for _, p in named]
-    was_training = model.training
-    model.train()
-    try:
-        with torch.enable_grad():
-            loss = exact_mll_loss(model, fused=False) * model.train_targets.numel()
-            grads = torch.autograd.grad(loss, params, create_graph=True)
-            g = torch.cat([gr.reshape(-1) for gr in grads])
-            rows = [
-                torch.cat([h.reshape(-1) for h in torch.autograd.grad(g[i], params, retain_graph=True)])
-                for i in range(g.numel())
-            ]
-    finally:
-        model.train(was_training)
-    hess = torch.stack(rows).detach()
-    hess = 0.5 * (hess + hess.T)
-    # an entry at the bound of its constraint (a damping at 0: raw value -> -inf) has a flat likelihood and no
-    # Gaussian approximation: it is held at its value (zero variance) and the others are approximated
-    free = ~at_bound_mask(structure, [name for name, _ in named])
-    if not bool(free.any()):
-        raise ValueError("every learnable J/R entry is at a bound of its constraint: no Laplace approximation")
-    idx = free.nonzero()[:, 0]
     sub = hess[idx[:, None], idx[None, :]]
     eig = torch.linalg.eigvalsh(sub)
     if bool((eig <= 0).any()):
@@ -129,3 +107,61 @@ def laplace_structure(model: ExactPHSModel) -> StructurePosterior:
         covariance=covariance,
     )
 
+
+def _structure_hessian(model: ExactPHSModel) -> tuple[list[tuple[str, torch.nn.Parameter]], Tensor, Tensor]:
+    """``(named raw parameters, Hessian (k, k) of the total negative log marginal likelihood, indices of the
+    elements not at a bound)`` of the learnable structure entries (autograd, double backward)."""
+    structure = model.structure
+    named = [(name, p) for name, p in structure.named_parameters() if p.requires_grad and p.numel()]
+    if not named:
+        raise ValueError("the structure has no learnable J/R entries: nothing to put a Laplace approximation on")
+    params = [p for _, p in named]
+    was_training = model.training
+    model.train()
+    try:
+        with torch.enable_grad():
+            loss = exact_mll_loss(model, fused=False) * model.train_targets.numel()
+            grads = torch.autograd.grad(loss, params, create_graph=True)
+            g = torch.cat([gr.reshape(-1) for gr in grads])
+            rows = [torch.cat([h.reshape(-1) for h in torch.autograd.grad(g[i], params, retain_graph=True)])
+                    for i in range(g.numel())]
+    finally:
+        model.train(was_training)
+    hess = torch.stack(rows).detach()
+    # an entry at the bound of its constraint (a damping at 0: raw value -> -inf) has a flat likelihood and no
+    # Gaussian approximation: it is held at its value (zero variance) and the others are approximated
+    free = ~at_bound_mask(structure, [name for name, _ in named])
+    if not bool(free.any()):
+        raise ValueError("every learnable J/R entry is at a bound of its constraint: no Laplace approximation")
+    return named, 0.5 * (hess + hess.T), free.nonzero()[:, 0]
+
+
+def entry_standard_errors(model: ExactPHSModel) -> dict[str, tuple[float, float]]:
+    r"""``{entry: (value, standard error)}`` of every learnable J/R/G entry of a fitted exact model: the
+    Laplace approximation of the marginal likelihood in the raw parameters, mapped to the entries by the
+    delta method (:math:`\mathrm{se} = |\partial v / \partial \theta|\, \sigma_\theta`). Entries at a bound
+    get 0; constant and state-dependent structures alike (a state-dependent module's parameters keep their
+    own names). Entries are named as in the fit summary (``R[2,2]``)."""
+    named, hess, idx = _structure_hessian(model)
+    cov = torch.zeros_like(hess)
+    sub = hess[idx[:, None], idx[None, :]]
+    eig = torch.linalg.eigvalsh(sub)
+    if bool((eig <= 0).any()):
+        raise ValueError(f"the Hessian of the negative marginal likelihood w.r.t. the structure entries is not positive "
+                         f"definite (eigenvalues {eig.tolist()}): fit the model first")
+    cov[idx[:, None], idx[None, :]] = torch.linalg.inv(sub)
+    raw_sd = cov.diagonal().clamp_min(0).sqrt()
+    constraints = {name: c for name, _, c in structure_parameters(model.structure)}
+    labels = entry_labels(model.structure)
+    out, offset = {}, 0
+    for name, p in named:
+        raw = p.detach().reshape(-1).clone().requires_grad_(True)
+        c = constraints.get(name)
+        with torch.enable_grad():
+            value = raw if c is None else c.transform(raw)
+            (slope,) = torch.autograd.grad(value.sum(), raw)  # element-wise transforms: the diagonal of the Jacobian
+        names = labels.get(name, [f"{name}[{i}]" for i in range(p.numel())])
+        for i in range(p.numel()):
+            out[names[i]] = (float(value[i].detach()), float(slope[i].abs() * raw_sd[offset + i]))
+        offset += p.numel()
+    return out
