@@ -178,9 +178,9 @@ def recipe_identify(case: Case, trajs, seed: int, options: dict | None = None, p
             return sample_identified(ident, x0, t, u, num_samples=S, seed=seed, structure_posterior=posterior)
 
     entries = _entries(case, structure)
-    try:  # the Laplace standard error of each learned entry, matched to the case's names by value
-        se = {round(v, 12): e for v, e in ident.entry_standard_errors().values()}
-        info["entry_se"] = {k: se[round(v, 12)] for k, v in entries.items() if round(v, 12) in se}
+    try:  # the Laplace standard error of each learned entry, matched to the case's names by |value| (K = -J[2,1])
+        se = {round(abs(v), 12): e for v, e in ident.entry_standard_errors().values()}
+        info["entry_se"] = {k: se[round(abs(v), 12)] for k, v in entries.items() if round(abs(v), 12) in se}
     except ValueError as err:
         info["entry_se_error"] = str(err)
     info["identification"] = ident  # for recipes that sample otherwise (dropped before the results are saved)
@@ -376,8 +376,11 @@ def evaluate(case: Case, fitted: Fitted, samples: int, seed: int, cache: dict) -
                     for i, lv in enumerate(LEVELS):
                         cover[lv].append(float(inside[i].to(D64).mean()))
                     width.append(float(((hi[-1] - lo[-1]) / scale).mean()))
-                except Exception as err:  # noqa: BLE001
+                except Exception as err:  # noqa: BLE001  (e.g. a sample whose trajectory diverges): scored as no coverage
                     out.setdefault("errors", []).append(f"sampling {where} {b}: {err!r}")
+                    for lv in LEVELS:
+                        cover[lv].append(0.0)
+                    width.append(float("inf"))
         out[f"traj_nrmse_{where}"] = sum(traj_err) / len(traj_err)
         if width:
             out[f"coverage_{where}"] = {f"{lv:g}": sum(c) / len(c) for lv, c in cover.items()}
@@ -509,6 +512,11 @@ def _merge(paths: list[Path]) -> dict:
     for path in paths:
         for name, recs in json.loads(path.read_text()).items():
             for rec, runs in recs.items():
+                for run in runs:  # bands that failed everywhere (saved before failures were scored): no coverage
+                    if "coverage_inside" in run or any("coverage_inside" in r for r in runs):
+                        for where in ("inside", "outside"):
+                            run.setdefault(f"coverage_{where}", {f"{lv:g}": 0.0 for lv in LEVELS})
+                            run.setdefault(f"width95_{where}", float("inf"))
                 results.setdefault(name, {}).setdefault(rec, []).extend(runs)
     return results
 
