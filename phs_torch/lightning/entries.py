@@ -2,11 +2,9 @@ r"""The learned entries of J, R and G with standard errors, for the fit summary.
 
 Entries are named as matrix entries with indices from 1, like the states x1, x2, ...: ``J[1,2]``,
 ``R[2,2]``, ``G[2,1]``. Standard errors (exact model only) come from the Laplace approximation of the
-marginal likelihood over the raw parameters (:func:`phs_torch.training.laplace_structure`: a Gaussian
-over the unconstrained values, e.g. the softplus pre-image of a damping), carried to the entries by
-the delta method: with :math:`v(\theta)` the entries and :math:`\Sigma` the Laplace covariance of the
-raw parameters :math:`\theta`, :math:`\operatorname{Cov}(v) \approx D \Sigma D^\top`,
-:math:`D = \partial v / \partial \theta` (by autograd).
+marginal likelihood over the raw parameters (a Gaussian over the unconstrained values, e.g. the
+softplus pre-image of a damping), carried to the entries by the delta method
+(:func:`phs_torch.training.entry_standard_errors`).
 """
 
 from __future__ import annotations
@@ -14,11 +12,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor, nn
+from torch import nn
 
 from ..models import ExactPHSModel
 from ..structure import PHSStructure, named_entries
-from ..training import AT_BOUND_RTOL, laplace_structure
+from ..training import AT_BOUND_RTOL, entry_standard_errors
 
 __all__ = ["AT_BOUND_TOLERANCE", "LearnedEntry", "learned_entries"]
 
@@ -42,18 +40,6 @@ class LearnedEntry:
         return self.lower_bound is not None and self.value - self.lower_bound < AT_BOUND_TOLERANCE
 
 
-def _delta_method(structure: PHSStructure, values: list[Tensor], names: list[str], covariance: Tensor) -> Tensor:
-    """Standard errors of ``values`` (each a function of the raw parameters ``names``)."""
-    params = dict(structure.named_parameters())
-    raw = [params[name] for name in names]
-    rows = []
-    for v in values:
-        grads = torch.autograd.grad(v, raw, retain_graph=True, allow_unused=True)
-        rows.append(torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1) for g, p in zip(grads, raw)]))
-    D = torch.stack(rows).to(covariance)
-    return torch.diagonal(D @ covariance @ D.T).clamp_min(0).sqrt()
-
-
 def learned_entries(model: nn.Module) -> tuple[list[LearnedEntry], list[str], list[str]]:
     """The learned entries of ``model.structure``, warnings (entries at a bound, a Laplace approximation
     that failed) and notes (standard errors not defined for the model, state-dependent parts not listed)."""
@@ -66,12 +52,11 @@ def learned_entries(model: nn.Module) -> tuple[list[LearnedEntry], list[str], li
         errors: list[float | None] = [None] * len(found)
         if found and isinstance(model, ExactPHSModel) and structure.is_constant:
             try:
-                posterior = laplace_structure(model)
+                se = entry_standard_errors(model)
             except ValueError as err:
                 warnings.append(f"no standard errors: {err}")
             else:
-                se = _delta_method(structure, [v for _, v, _ in found], posterior.names, posterior.covariance)
-                errors = [float(s) for s in se]
+                errors = [se[name][1] for name, _, _ in found]
         elif found and not isinstance(model, ExactPHSModel):
             notes.append("standard errors need the exact model's marginal likelihood (Laplace approximation); "
                          f"not available for {type(model).__name__}")

@@ -15,7 +15,7 @@ from torch import Tensor
 
 from ..models import ExactPHSModel
 from ..rng import randn
-from ..structure import PHSStructure, entry_labels
+from ..structure import PHSStructure, named_entries
 from .bounds import at_bound_mask
 from .exact import exact_mll_loss
 from .prefit import structure_parameters
@@ -137,31 +137,42 @@ def _structure_hessian(model: ExactPHSModel) -> tuple[list[tuple[str, torch.nn.P
 
 
 def entry_standard_errors(model: ExactPHSModel) -> dict[str, tuple[float, float]]:
-    r"""``{entry: (value, standard error)}`` of every learnable J/R/G entry of a fitted exact model: the
-    Laplace approximation of the marginal likelihood in the raw parameters, mapped to the entries by the
-    delta method (:math:`\mathrm{se} = |\partial v / \partial \theta|\, \sigma_\theta`). Entries at a bound
-    get 0; constant and state-dependent structures alike (a state-dependent module's parameters keep their
-    own names). Entries are named as in the fit summary (``R[2,2]``)."""
+    r"""``{entry: (value, standard error)}`` of every learnable J/R/G entry of a fitted exact model.
+
+    The Laplace approximation of the marginal likelihood over the raw (unconstrained) parameters,
+    :math:`\Sigma = H^{-1}`, is carried to the entries v by the delta method,
+    :math:`\operatorname{Cov}(v) \approx D \Sigma D^\top`, :math:`D = \partial v / \partial \theta` (autograd).
+    The library's constant J, R and G modules are reported as matrix entries (``R[2,2]``, named as in the fit
+    summary; a wrapper such as a standardised structure reports its user's entries, in the data's units);
+    the parameters of a module of the state under their own names (their constrained values). Entries at a
+    bound get 0.
+    """
     named, hess, idx = _structure_hessian(model)
-    cov = torch.zeros_like(hess)
     sub = hess[idx[:, None], idx[None, :]]
     eig = torch.linalg.eigvalsh(sub)
     if bool((eig <= 0).any()):
         raise ValueError(f"the Hessian of the negative marginal likelihood w.r.t. the structure entries is not positive "
                          f"definite (eigenvalues {eig.tolist()}): fit the model first")
+    cov = torch.zeros_like(hess)
     cov[idx[:, None], idx[None, :]] = torch.linalg.inv(sub)
-    raw_sd = cov.diagonal().clamp_min(0).sqrt()
+    params = [p for _, p in named]
+    base = getattr(model.structure, "original", model.structure)
     constraints = {name: c for name, _, c in structure_parameters(model.structure)}
-    labels = entry_labels(model.structure)
-    out, offset = {}, 0
-    for name, p in named:
-        raw = p.detach().reshape(-1).clone().requires_grad_(True)
-        c = constraints.get(name)
-        with torch.enable_grad():
-            value = raw if c is None else c.transform(raw)
-            (slope,) = torch.autograd.grad(value.sum(), raw)  # element-wise transforms: the diagonal of the Jacobian
-        names = labels.get(name, [f"{name}[{i}]" for i in range(p.numel())])
-        for i in range(p.numel()):
-            out[names[i]] = (float(value[i].detach()), float(slope[i].abs() * raw_sd[offset + i]))
-        offset += p.numel()
-    return out
+    values: list[tuple[str, Tensor]] = []
+    with torch.enable_grad():
+        if isinstance(base, PHSStructure):
+            values += [(label, v) for label, v, _ in named_entries(base)[0]]
+        covered = {id(p) for _, v in values for p, g in zip(params, _grads(v, params)) if g is not None}
+        for name, p in named:  # parameters of modules of the state: their constrained values, element by element
+            if id(p) not in covered:
+                c = constraints.get(name)
+                flat = (p if c is None else c.transform(p)).reshape(-1)
+                values += [(f"{name}[{i}]" if p.numel() > 1 else name, flat[i]) for i in range(p.numel())]
+        D = torch.stack([torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1) for g, p in zip(_grads(v, params), params)])
+                         for _, v in values])
+    se = (D @ cov @ D.T).diagonal().clamp_min(0).sqrt()
+    return {label: (float(v.detach()), float(e)) for (label, v), e in zip(values, se)}
+
+
+def _grads(value: Tensor, params: list[torch.nn.Parameter]) -> tuple[Tensor | None, ...]:
+    return torch.autograd.grad(value, params, retain_graph=True, allow_unused=True)
