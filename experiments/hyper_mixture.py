@@ -2,8 +2,8 @@
 
 Type-II maximum likelihood fixes the kernel hyperparameters, the learned noise and the J/R entries at
 their optimum. Their joint Laplace approximation, theta ~ N(theta_hat, H^-1) with H the Hessian of the
-negative log marginal likelihood in all raw (unconstrained) parameters (autograd, double backward
-through gpytorch's exact MLL), is drawn G times; each draw conditions S / G pathwise samples of H, and
+negative log marginal likelihood in all raw (unconstrained) parameters
+(:func:`phs_torch.training.laplace.marginal_hessian`), is drawn G times; each draw conditions S / G pathwise samples of H, and
 the bands are the quantiles of the mixture. Directions whose curvature is not positive (a noise at its
 floor, an entry at its bound) get no spread. Used by ``generalisation.py --recipes identify-hypermix``;
 measured there (README, "Generalisation"), it is not part of the library.
@@ -16,7 +16,7 @@ from torch import Tensor
 
 from phs_torch.models import ExactPHSModel
 from phs_torch.sampling import HamiltonianSamples, sample_hamiltonians
-from phs_torch.training import exact_mll_loss
+from phs_torch.training.laplace import marginal_hessian
 
 __all__ = ["hyperparameter_laplace", "mixture_samples"]
 
@@ -24,18 +24,9 @@ __all__ = ["hyperparameter_laplace", "mixture_samples"]
 def hyperparameter_laplace(model: ExactPHSModel, rel_floor: float = 1e-8) -> tuple[list[torch.nn.Parameter], Tensor, Tensor]:
     """``(params, mean (k,), covariance (k, k))`` over every learnable raw parameter of the fitted model."""
     params = [p for p in model.parameters() if p.requires_grad and p.numel()]
-    model.train()
-    try:
-        with torch.enable_grad():
-            loss = exact_mll_loss(model, fused=False) * model.train_targets.numel()
-            grads = torch.autograd.grad(loss, params, create_graph=True)
-            g = torch.cat([gr.reshape(-1) for gr in grads])
-            rows = [torch.cat([h.reshape(-1) for h in torch.autograd.grad(g[i], params, retain_graph=True)])
-                    for i in range(g.numel())]
-    finally:
-        model.eval()
-    hess = torch.stack(rows).detach()
-    lam, V = torch.linalg.eigh(0.5 * (hess + hess.T))
+    hess = marginal_hessian(model, params)
+    model.eval()
+    lam, V = torch.linalg.eigh(hess)
     keep = lam > rel_floor * lam.abs().max()
     inv = torch.where(keep, 1.0 / lam.clamp_min(1e-300), torch.zeros_like(lam))
     return params, torch.cat([p.detach().reshape(-1) for p in params]), (V * inv) @ V.T

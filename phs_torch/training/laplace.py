@@ -20,7 +20,7 @@ from .bounds import at_bound_mask
 from .exact import exact_mll_loss
 from .prefit import structure_parameters
 
-__all__ = ["StructurePosterior", "entry_standard_errors", "laplace_structure"]
+__all__ = ["StructurePosterior", "entry_standard_errors", "laplace_structure", "marginal_hessian"]
 
 
 @dataclass
@@ -108,14 +108,9 @@ def laplace_structure(model: ExactPHSModel) -> StructurePosterior:
     )
 
 
-def _structure_hessian(model: ExactPHSModel) -> tuple[list[tuple[str, torch.nn.Parameter]], Tensor, Tensor]:
-    """``(named raw parameters, Hessian (k, k) of the total negative log marginal likelihood, indices of the
-    elements not at a bound)`` of the learnable structure entries (autograd, double backward)."""
-    structure = model.structure
-    named = [(name, p) for name, p in structure.named_parameters() if p.requires_grad and p.numel()]
-    if not named:
-        raise ValueError("the structure has no learnable J/R entries: nothing to put a Laplace approximation on")
-    params = [p for _, p in named]
+def marginal_hessian(model: ExactPHSModel, params: list[torch.nn.Parameter]) -> Tensor:
+    """The Hessian ``(k, k)`` of the total negative log marginal likelihood of ``model`` in ``params``
+    (autograd: double backward through gpytorch's exact MLL), symmetrised."""
     was_training = model.training
     model.train()
     try:
@@ -128,12 +123,23 @@ def _structure_hessian(model: ExactPHSModel) -> tuple[list[tuple[str, torch.nn.P
     finally:
         model.train(was_training)
     hess = torch.stack(rows).detach()
+    return 0.5 * (hess + hess.T)
+
+
+def _structure_hessian(model: ExactPHSModel) -> tuple[list[tuple[str, torch.nn.Parameter]], Tensor, Tensor]:
+    """``(named raw parameters, Hessian (k, k) of the total negative log marginal likelihood, indices of the
+    elements not at a bound)`` of the learnable structure entries."""
+    structure = model.structure
+    named = [(name, p) for name, p in structure.named_parameters() if p.requires_grad and p.numel()]
+    if not named:
+        raise ValueError("the structure has no learnable J/R entries: nothing to put a Laplace approximation on")
+    hess = marginal_hessian(model, [p for _, p in named])
     # an entry at the bound of its constraint (a damping at 0: raw value -> -inf) has a flat likelihood and no
     # Gaussian approximation: it is held at its value (zero variance) and the others are approximated
     free = ~at_bound_mask(structure, [name for name, _ in named])
     if not bool(free.any()):
         raise ValueError("every learnable J/R entry is at a bound of its constraint: no Laplace approximation")
-    return named, 0.5 * (hess + hess.T), free.nonzero()[:, 0]
+    return named, hess, free.nonzero()[:, 0]
 
 
 def entry_standard_errors(model: ExactPHSModel) -> dict[str, tuple[float, float]]:
