@@ -174,3 +174,23 @@ def test_fit_exact_minimises_a_given_objective_with_learned_basis_variances(mode
         assert torch.equal(prior.feature_variances()[:2], prior.variances()[:1].expand(2))  # degree 1: x1, x2
     finally:
         del model.basis_prior
+
+
+def test_a_model_with_a_polynomial_mean_round_trips_through_a_checkpoint_exactly(tmp_path):
+    gen = torch.Generator().manual_seed(6)
+    x = torch.randn(30, 2, generator=gen, dtype=D64)
+    dx = torch.stack([x[:, 1], -x[:, 0] - x[:, 0] ** 3 - 0.2 * x[:, 1]], -1)
+    structure = lambda: PHSStructure(2, J=J2, R=DiagonalDissipation(2, [0.0, 0.5], [False, True]))  # noqa: E731
+    model = ExactPHSModel(x, dx, structure())
+    condition_on_basis(model, BasisPrior(PolynomialBasis(x.mean(0), x.std(0), 4), 10.0, learn=False))
+    path = tmp_path / "model.pt"
+    torch.save({"payload": model.training_payload(), "state": model.state_dict()}, path)
+    saved = torch.load(path, weights_only=True)
+    again = ExactPHSModel.from_payload(saved["payload"], structure())
+    again.load_state_dict(saved["state"])
+    again.eval()
+    xt = torch.randn(7, 2, generator=gen, dtype=D64) * 2
+    assert torch.equal(again.predict_hamiltonian(xt), model.predict_hamiltonian(xt))
+    assert torch.equal(again.hamiltonian_mean.weight_covariance, model.hamiltonian_mean.weight_covariance)
+    a, b = (sample_hamiltonians(m, 8, seed=1)(xt) for m in (model, again))
+    assert torch.equal(a, b)
