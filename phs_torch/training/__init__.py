@@ -1,32 +1,48 @@
 """Fitting GP-PHS models: exact marginal likelihood (full batch), the variational ELBO (minibatches),
-the collapsed sparse bound (full data, L-BFGS), multi-start, the Laplace approximation of J/R, warnings for
-entries at a bound, the polynomial pre-fit start, and :func:`identify` (the robust default pipeline)."""
+the collapsed sparse bound (full data, L-BFGS), multi-start, the Laplace approximation of J/R and the entries'
+standard errors, warnings for entries at a bound, the polynomial pre-fit start, explicit polynomial basis
+functions of H, and :func:`identify` (the robust default pipeline)."""
 
-from .collapsed import collapsed_bound, collapsed_warm_start, fit_collapsed, set_optimal_variational_distribution
+from .basis import BasisPrior, basis_design, basis_marginal_loss, condition_on_basis
 from .bounds import AT_BOUND_RTOL, boundary_messages, warn_at_bounds
+from .collapsed import (
+    collapsed_bound,
+    collapsed_warm_start,
+    fit_collapsed,
+    set_optimal_variational_distribution,
+)
 from .exact import exact_mll_loss, fit_exact
 from .identify import Identification, identify
 from .laplace import StructurePosterior, entry_standard_errors, laplace_structure
 from .lbfgs import lbfgs
 from .multistart import best_of_starts
+from .optimizers import (
+    VARIATIONAL_DEFAULTS,
+    VariationalDefaults,
+    split_variational_parameters,
+    variational_optimizers,
+)
 from .prefit import PrefitResult, prefit_start, prefit_structure, structure_parameters
-from .optimizers import VARIATIONAL_DEFAULTS, VariationalDefaults, split_variational_parameters, variational_optimizers
 from .results import FitResult, VariationalFitResult
 from .variational import fit_variational, variational_elbo_loss
 
 __all__ = [
     "AT_BOUND_RTOL",
     "VARIATIONAL_DEFAULTS",
+    "BasisPrior",
     "FitResult",
     "Identification",
     "PrefitResult",
     "StructurePosterior",
     "VariationalDefaults",
     "VariationalFitResult",
+    "basis_design",
+    "basis_marginal_loss",
     "best_of_starts",
     "boundary_messages",
     "collapsed_bound",
     "collapsed_warm_start",
+    "condition_on_basis",
     "entry_standard_errors",
     "exact_mll_loss",
     "fit_collapsed",
