@@ -194,3 +194,21 @@ def test_a_model_with_a_polynomial_mean_round_trips_through_a_checkpoint_exactly
     assert torch.equal(again.hamiltonian_mean.weight_covariance, model.hamiltonian_mean.weight_covariance)
     a, b = (sample_hamiltonians(m, 8, seed=1)(xt) for m in (model, again))
     assert torch.equal(a, b)
+
+
+def test_the_variational_sampler_refuses_a_weight_posterior_it_cannot_draw():
+    from phs_torch.models import VariationalPHSModel
+
+    basis = PolynomialBasis([0.0, 0.0], [1.0, 1.0], 2)
+    mean = PolynomialMean(basis, torch.zeros(basis.num_features, dtype=D64), torch.eye(basis.num_features, dtype=D64))
+    model = VariationalPHSModel(torch.randn(6, 2, dtype=D64), PHSStructure(2, J=J2), hamiltonian_mean=mean)
+    with pytest.raises(ValueError, match="supported for the exact model only"):
+        sample_hamiltonians(model, 4, seed=0)
+    Z = torch.randn(6, 2, dtype=D64)
+    fixed = VariationalPHSModel(Z, PHSStructure(2, J=J2),
+                                hamiltonian_mean=PolynomialMean(basis, torch.arange(basis.num_features, dtype=D64)))
+    plain = VariationalPHSModel(Z, PHSStructure(2, J=J2))
+    x = torch.randn(3, 2, dtype=D64)
+    # without a weight posterior the polynomial is every path's mean part, on top of the same q(u) paths
+    h, h0 = sample_hamiltonians(fixed, 4, seed=0)(x), sample_hamiltonians(plain, 4, seed=0)(x)
+    assert torch.allclose(h, h0 + fixed.hamiltonian_mean(x), atol=1e-10)

@@ -216,6 +216,10 @@ def _draw_variational(model: VariationalPHSModel, S: int, F: int, frequencies: s
                       structure_posterior: StructurePosteriorLike) -> HamiltonianSamples:
     if structure_posterior is not None:
         raise ValueError("`structure_posterior` is supported for the exact model only")
+    mean = model.hamiltonian_mean
+    if isinstance(mean, PolynomialMean) and mean.weight_covariance is not None:
+        raise ValueError("a polynomial mean with a weight posterior (condition_on_basis) is supported for the exact model "
+                         "only; give the variational model a PolynomialMean without weight_covariance")
     model.eval()
     Z = model.inducing_points.detach()
     M, n = Z.shape
