@@ -68,6 +68,7 @@ from phs_torch import (
     sample_hamiltonians,
     sample_rollout,
 )
+from phs_torch.bands import quantiles
 from phs_torch.systems.suite import SUITE_CASES, Case, get_suite_case
 
 D64 = torch.float64
@@ -341,9 +342,17 @@ def centred_rel_rmse(pred: Tensor, true: Tensor) -> float:
     return float(err.pow(2).mean().sqrt() / true.std())
 
 
+#: how the band edges are read off the S sampled trajectories: "weibull" (the library's
+#: :func:`phs_torch.bands.quantiles`, positions p (S + 1): a band whose expected coverage equals its level) or
+#: "linear" (torch.quantile, positions 1 + p (S - 1): the estimator of the runs before the library moved to
+#: the former; with S = 64 it covers 92.1 % at a nominal 95 % even for an exact posterior)
+QUANTILE_METHOD = "weibull"
+
+
 def quantile_bands(traj: Tensor, levels=LEVELS) -> tuple[Tensor, Tensor]:
     lv = torch.tensor(levels, dtype=D64)
-    q = torch.quantile(traj, torch.cat([(1 - lv) / 2, (1 + lv) / 2]), dim=1)  # (2L, T, n)
+    p = torch.cat([(1 - lv) / 2, (1 + lv) / 2])
+    q = quantiles(traj, p, dim=1) if QUANTILE_METHOD == "weibull" else torch.quantile(traj, p, dim=1)  # (2L, T, n)
     return q[: len(levels)], q[len(levels):]
 
 
@@ -541,12 +550,17 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=64, help="sample paths per band (0: no bands)")
     parser.add_argument("--plain", action="store_true", help="also fit the plain exact GP-PHS reference")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--quantiles", choices=["weibull", "linear"], default="weibull",
+                        help="band edges from the samples: the library's p (S + 1) positions (Hyndman & Fan type 6, "
+                             "default) or torch.quantile's (type 7, the runs before the library used type 6)")
     parser.add_argument("--json", type=Path, default=None, help="write the results (after every system)")
     parser.add_argument("--merge", type=Path, nargs="+", default=None, help="print the tables of saved runs")
     parser.add_argument("--markdown", action="store_true", help="with --merge: the README's tables (the first recipe "
                         "of --recipes, or of the files, is the main one)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    global QUANTILE_METHOD
+    QUANTILE_METHOD = args.quantiles
     start_all = time.perf_counter()
     if args.merge:
         results = _merge(args.merge)

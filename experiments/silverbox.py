@@ -52,6 +52,7 @@ from phs_torch import (
     sample_hamiltonians,
     sample_rollout,
 )
+from phs_torch.bands import quantiles
 from phs_torch.data import PHSData
 from phs_torch.dynamics import RecordedInput
 from phs_torch.models import KineticEnergy, linear_start
@@ -116,7 +117,7 @@ def equilibrium(model: VariationalPHSModel, u0: Tensor) -> Tensor:
 
 def band_stats(samples_y: Tensor, measured: Tensor, level: float = 0.95) -> dict[str, float]:
     """Coverage of ``measured (T,)`` by the central ``level`` band of ``samples_y (T, S)`` and its mean width (mV)."""
-    lo, hi = torch.quantile(samples_y, torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=torch.float64), dim=1)
+    lo, hi = quantiles(samples_y, torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=torch.float64), dim=1)
     inside = (measured >= lo) & (measured <= hi)
     return {"coverage": float(inside.double().mean()), "width_mV": float((hi - lo).mean() * 1e3)}
 
@@ -251,7 +252,7 @@ def make_figures(yg: Tensor, V_mean: Tensor, V_std: Tensor, t: Tensor, y: Tensor
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(11, 3.6))
     sel = slice(score_start, score_start + 600)
-    lo, hi = torch.quantile(ys, torch.tensor([0.025, 0.975], dtype=torch.float64), dim=1)
+    lo, hi = quantiles(ys, torch.tensor([0.025, 0.975], dtype=torch.float64), dim=1)
     tt = t.numpy()[sel]
     ax.plot(tt, ((y - y_mean) * 1e3).numpy()[sel], lw=0.8, label="measured - GP-PHS mean")
     ax.fill_between(tt, ((lo - y_mean) * 1e3).numpy()[sel], ((hi - y_mean) * 1e3).numpy()[sel], alpha=0.3,

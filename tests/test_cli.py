@@ -83,7 +83,7 @@ def test_resume_continues_the_same_run_and_rollout(fitted_run, magnet_file, monk
     assert out["samples"].shape == (201, 8, 2) and out["lower"].shape == (201, 2)
     assert (out["lower"] <= out["upper"]).all() and (out["upper"] - out["lower"])[-1].min() > 0
     np.testing.assert_allclose(out["samples"][0], np.tile([-3.0, 0.0], (8, 1)))
-    np.testing.assert_allclose(out["lower"], np.quantile(out["samples"], 0.05, axis=1), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out["lower"], np.quantile(out["samples"], 0.05, axis=1, method="weibull"), rtol=0, atol=1e-12)
     assert float(out["level"]) == 0.9
 
 

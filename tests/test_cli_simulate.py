@@ -49,8 +49,8 @@ def test_simulate_samples_default_x0_and_option_x0(fitted_run, tmp_path):
     assert out["samples"].shape == (6, 41, 2) and out["lower"].shape == (41, 2)
     np.testing.assert_array_equal(out["x0"], [0.0, 0.0])
     np.testing.assert_array_equal(out["samples"][:, 0], np.zeros((6, 2)))
-    np.testing.assert_allclose(out["lower"], np.quantile(out["samples"], 0.025, axis=0), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(out["upper"], np.quantile(out["samples"], 0.975, axis=0), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out["lower"], np.quantile(out["samples"], 0.025, axis=0, method="weibull"), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out["upper"], np.quantile(out["samples"], 0.975, axis=0, method="weibull"), rtol=0, atol=1e-12)
     assert (out["upper"] - out["lower"])[-1].min() > 0
     # the default interpolation is RecordedInput's own
     module = load_phs_checkpoint(ckpt)

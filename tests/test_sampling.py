@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from gpytorch.kernels import RQKernel, ScaleKernel
@@ -337,7 +338,8 @@ def test_bands_quantiles_and_coverage() -> None:
     gen = torch.Generator().manual_seed(0)
     values = torch.randn(5, 301, 2, 3, generator=gen, dtype=DT)  # (T, S, B, n)
     q = torch.tensor([0.05, 0.5, 0.975], dtype=DT)
-    assert torch.allclose(quantiles(values, q, dim=1), torch.quantile(values, q, dim=1))
+    ref = np.quantile(values.numpy(), q.numpy(), axis=1, method="weibull")  # Hyndman & Fan definition 6
+    assert torch.allclose(quantiles(values, q, dim=1), torch.from_numpy(ref))
     energy = torch.zeros(5, 301, 2, dtype=DT)
     bands = TrajectoryBands.from_trajectories(torch.arange(5, dtype=DT), values, energy, (0.5, 0.9))
     assert bands.lower.shape == (2, 5, 2, 3) and bands.mean.shape == (5, 2, 3)
@@ -457,3 +459,21 @@ def test_smoothing_autocorrelation_time() -> None:
         smoothing_autocorrelation_time(measured_derivatives(t, z, z))
     with pytest.raises(TypeError, match="DerivativeEstimate"):
         smoothing_autocorrelation_time(z)
+
+
+def test_band_quantiles_cover_a_new_draw_at_their_level_for_few_samples() -> None:
+    """With S = 64 exchangeable draws the band between the (1 -+ level)/2 quantiles holds a further draw with
+    probability ``level`` (Monte Carlo over 40,000 repetitions); torch.quantile's positions give less. With
+    S = 16 the 95 % band is the sample range, which holds a new draw with probability 15 / 17."""
+    gen = torch.Generator().manual_seed(1)
+    draws = torch.randn(40_000, 64, generator=gen, dtype=DT)
+    new = torch.randn(40_000, generator=gen, dtype=DT)
+    for level in (0.5, 0.8, 0.9, 0.95):
+        p = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=DT)
+        lo, hi = quantiles(draws, p, dim=1)
+        assert float(((new >= lo) & (new <= hi)).double().mean()) == pytest.approx(level, abs=0.008)
+        lo7, hi7 = torch.quantile(draws, p, dim=1)
+        assert float(((new >= lo7) & (new <= hi7)).double().mean()) < level - 0.01
+    lo, hi = quantiles(draws[:, :16], torch.tensor([0.025, 0.975], dtype=DT), dim=1)
+    assert torch.equal(lo, draws[:, :16].min(1).values) and torch.equal(hi, draws[:, :16].max(1).values)
+    assert float(((new >= lo) & (new <= hi)).double().mean()) == pytest.approx(15 / 17, abs=0.008)

@@ -33,11 +33,20 @@ DEFAULT_LEVELS: tuple[float, ...] = (0.5, 0.8, 0.9, 0.95)
 
 
 def quantiles(values: Tensor, q: Tensor, dim: int = 0) -> Tensor:
-    """Quantiles ``q (Q,)`` of ``values`` along ``dim`` with linear interpolation (as ``torch.quantile``,
-    without its input-size limit): ``(Q, *shape without dim)``."""
+    r"""Quantiles ``q (Q,)`` of S samples ``values`` along ``dim``: ``(Q, *shape without dim)``.
+
+    The q-quantile is read at the (1-based) order-statistic position :math:`q (S + 1)`, interpolated
+    linearly and clamped to the sample range (Hyndman & Fan 1996, definition 6; numpy's
+    ``method="weibull"``). For exchangeable draws a further draw falls below the k-th order statistic with
+    probability k / (S + 1), so the band between the :math:`(1 \mp \text{level})/2` quantiles contains a new
+    draw from the same distribution with probability ``level`` for any S. ``torch.quantile``'s positions
+    :math:`1 + q (S - 1)` (definition 7) make that band too narrow for small S: 92.1 % instead of 95 % with
+    S = 64 (87.2 / 77.5 / 48.5 % at 90 / 80 / 50 %). A level needs :math:`S \ge 2 / (1 - \text{level}) - 1`
+    samples (39 for 95 %); with fewer its band is the sample range, which covers (S - 1) / (S + 1).
+    """
     v = values.movedim(dim, 0).sort(0).values
     S = v.shape[0]
-    pos = q.to(v.dtype) * (S - 1)
+    pos = (q.to(v.dtype) * (S + 1) - 1).clamp(0, S - 1)  # 0-based
     lo = pos.floor().long().clamp(0, S - 1)
     hi = (lo + 1).clamp(max=S - 1)
     frac = (pos - lo.to(v.dtype)).reshape(-1, *([1] * (v.dim() - 1)))
