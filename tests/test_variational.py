@@ -341,3 +341,37 @@ def test_collapsed_multi_start_escapes_the_zero_damping_optimum():
         assert not model.training
         assert result.loss == pytest.approx(single["small_damping"][0], abs=1e-10)
         assert float(model.structure.dissipation()[1, 1]) == pytest.approx(single["small_damping"][1], rel=1e-8)
+
+
+def test_collapsed_fit_keeps_its_best_point_when_a_step_loses_positive_definiteness(small_data, monkeypatch):
+    """A line-search trial whose K_uu is not PD (raised on the 4th evaluation here) ends the fit at the best point
+    evaluated so far, with a warning, instead of raising out of L-BFGS."""
+    import phs_torch.training.collapsed as collapsed_module
+    from linear_operator.utils.errors import NotPSDError
+
+    from phs_torch.training import fit_collapsed
+
+    x, y = small_data
+    dataset = torch.utils.data.TensorDataset(x, y, torch.zeros(x.shape[0], 0, dtype=DT), torch.full_like(y, 0.05**2))
+    model = VariationalPHSModel(select_inducing_points(x, 20), structure(r=1.0, learn=True))
+    set_hyperparameters(model)
+    from phs_torch.training import split_variational_parameters
+
+    hyper = split_variational_parameters(model)[1]  # what L-BFGS moves (q(v) is set to its optimum afterwards)
+    calls, seen = {"n": 0}, []
+    original = collapsed_module.collapsed_bound
+
+    def failing(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise NotPSDError("Matrix not positive definite after repeatedly adding jitter up to 1.0e-06.")
+        out = original(*args, **kwargs)
+        seen.append((float(out.detach()), [p.detach().clone() for p in hyper]))
+        return out
+
+    monkeypatch.setattr(collapsed_module, "collapsed_bound", failing)
+    with pytest.warns(RuntimeWarning, match="a step at evaluation 4 failed .*NotPSDError.*kept the best point"):
+        result = fit_collapsed(model, dataset, max_iter=20)
+    best_bound, best_params = max(seen, key=lambda e: e[0])
+    assert result.evaluations == 3 and len(seen) == 3 and seen[0][0] < best_bound
+    assert all(torch.equal(p.detach(), b) for p, b in zip(hyper, best_params))

@@ -23,10 +23,12 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable, Sequence
 
 import torch
 from gpytorch.distributions import MultivariateNormal
+from linear_operator.utils.errors import NanError, NotPSDError
 from torch import Tensor
 from torch.utils.data import TensorDataset
 
@@ -196,6 +198,7 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset | PHSData, 
                                                                       if p.requires_grad]
     opt = lbfgs(params, max_iter=max_iter, tolerance=tolerance)
     losses: list[float] = []
+    best: list[Tensor] = []  # the parameters of the lowest loss evaluated so far
     model.train()
     start = time.perf_counter()
 
@@ -207,9 +210,22 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset | PHSData, 
             raise FloatingPointError("the collapsed bound became non-finite; check the data scale")
         loss.backward()
         losses.append(float(loss.detach()))
+        if losses[-1] <= min(losses):
+            best[:] = [p.detach().clone() for p in params]
         return loss
 
-    opt.step(closure)
+    try:
+        opt.step(closure)
+    except (FloatingPointError, NotPSDError, NanError) as err:
+        if not losses:  # the start itself fails: nothing to keep
+            raise
+        # a line-search trial left the region where K_uu (or the noise) is positive definite: keep the best point
+        with torch.no_grad():
+            for p, value in zip(params, best):
+                p.copy_(value)
+        warnings.warn(f"fit_collapsed: a step at evaluation {len(losses) + 1} failed ({type(err).__name__}: {err}); "
+                      f"stopped there and kept the best point evaluated so far (loss {min(losses):.6g})",
+                      RuntimeWarning, stacklevel=2)
     warn_if_unmoved(losses, "fit_collapsed")
     with torch.no_grad():  # one pass over the data gives both q(v) and the final bound (it does not depend on q)
         y = model.regression_targets(x, dx, u)
