@@ -20,6 +20,25 @@ D64 = torch.float64
 J2 = [[0.0, 1.0], [-1.0, 0.0]]
 
 
+def _loop_gradients(z: torch.Tensor, degree: int) -> torch.Tensor:
+    """Reference: the gradient of every monomial, one exponent at a time (``(N, K, n)``, the same order)."""
+    import itertools
+
+    N, n = z.shape
+    cols = []
+    for d in range(1, degree + 1):
+        for combo in itertools.combinations_with_replacement(range(n), d):
+            powers = torch.bincount(torch.tensor(combo), minlength=n)
+            g = z.new_zeros(N, n)
+            for i in range(n):
+                if powers[i]:
+                    lowered = powers.clone()
+                    lowered[i] -= 1
+                    g[:, i] = powers[i] * torch.prod(z ** lowered.to(z), -1)
+            cols.append(g)
+    return torch.stack(cols, 1)
+
+
 def test_monomials_against_autograd_and_the_prefit_loop():
     z = torch.randn(7, 3, dtype=D64, generator=torch.Generator().manual_seed(0))
     z[0, 1] = 0.0  # the exclusive products must be exact at 0
@@ -29,7 +48,8 @@ def test_monomials_against_autograd_and_the_prefit_loop():
     values = monomial_values(zg, P)
     auto = torch.stack([torch.autograd.grad(values[:, k].sum(), zg, retain_graph=True)[0] for k in range(P.shape[0])], 1)
     assert torch.allclose(monomial_gradients(z, P), auto, atol=1e-12)
-    assert torch.allclose(monomial_gradients(z, P), polynomial_gradients(z, 4), atol=1e-12)
+    assert torch.allclose(monomial_gradients(z, P), _loop_gradients(z, 4), atol=1e-12)
+    assert torch.equal(polynomial_gradients(z, 4), monomial_gradients(z, P))  # the pre-fit's are these
     basis = PolynomialBasis(torch.tensor([0.5, -1.0, 2.0], dtype=D64), torch.tensor([2.0, 0.5, 1.0], dtype=D64), 4)
     x = torch.randn(5, 3, dtype=D64).requires_grad_(True)
     phi = basis.features(x)
@@ -180,7 +200,7 @@ def test_a_model_with_a_polynomial_mean_round_trips_through_a_checkpoint_exactly
     gen = torch.Generator().manual_seed(6)
     x = torch.randn(30, 2, generator=gen, dtype=D64)
     dx = torch.stack([x[:, 1], -x[:, 0] - x[:, 0] ** 3 - 0.2 * x[:, 1]], -1)
-    structure = lambda: PHSStructure(2, J=J2, R=DiagonalDissipation(2, [0.0, 0.5], [False, True]))  # noqa: E731
+    structure = lambda: PHSStructure(2, J=J2, R=DiagonalDissipation(2, [0.0, 0.5], [False, True]))
     model = ExactPHSModel(x, dx, structure())
     condition_on_basis(model, BasisPrior(PolynomialBasis(x.mean(0), x.std(0), 4), 10.0, learn=False))
     path = tmp_path / "model.pt"

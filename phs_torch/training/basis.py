@@ -49,8 +49,8 @@ class BasisPrior(nn.Module):
         super().__init__()
         self.basis = basis
         start = torch.full((basis.degree,), float(variance), dtype=torch.float64, device=basis.center.device)
-        self.register_parameter("raw_variance", nn.Parameter(Positive().inverse_transform(start), requires_grad=learn))
-        self.register_constraint("raw_variance", Positive())
+        self.raw_variance_constraint = Positive()
+        self.raw_variance = nn.Parameter(self.raw_variance_constraint.inverse_transform(start), requires_grad=learn)
         self.register_buffer("degree_of_feature", basis.powers.sum(-1) - 1)
 
     def variances(self) -> Tensor:
@@ -60,10 +60,6 @@ class BasisPrior(nn.Module):
     def feature_variances(self) -> Tensor:
         """The prior variance of each weight ``(K,)``."""
         return self.variances()[self.degree_of_feature]
-
-    # gpytorch-style constraint registration, without making this a gpytorch Module
-    def register_constraint(self, name: str, constraint: Positive) -> None:
-        self.add_module(f"{name}_constraint", constraint)
 
 
 def basis_design(model: ExactPHSModel, basis: PolynomialBasis) -> Tensor:

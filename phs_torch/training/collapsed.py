@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from collections.abc import Callable, Sequence
 
 import torch
@@ -41,7 +40,7 @@ from .lbfgs import lbfgs
 from .multistart import best_of_starts
 from .optimizers import split_variational_parameters
 from .datasets import dataset_tensors
-from .results import FitResult, warn_if_unmoved
+from .results import FitResult, restore_best_point, warn_if_unmoved
 from .whitened import whitened_statistics
 
 __all__ = ["collapsed_bound", "collapsed_warm_start", "fit_collapsed", "set_optimal_variational_distribution",
@@ -220,12 +219,8 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset | PHSData, 
         if not losses:  # the start itself fails: nothing to keep
             raise
         # a line-search trial left the region where K_uu (or the noise) is positive definite: keep the best point
-        with torch.no_grad():
-            for p, value in zip(params, best):
-                p.copy_(value)
-        warnings.warn(f"fit_collapsed: a step at evaluation {len(losses) + 1} failed ({type(err).__name__}: {err}); "
-                      f"stopped there and kept the best point evaluated so far (loss {min(losses):.6g})",
-                      RuntimeWarning, stacklevel=2)
+        restore_best_point(params, best, losses, f"fit_collapsed: a step at evaluation {len(losses) + 1} failed "
+                           f"({type(err).__name__}: {err})")
     warn_if_unmoved(losses, "fit_collapsed")
     with torch.no_grad():  # one pass over the data gives both q(v) and the final bound (it does not depend on q)
         y = model.regression_targets(x, dx, u)

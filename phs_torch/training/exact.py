@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from collections.abc import Callable, Sequence
 from typing import Literal
 
@@ -31,7 +30,7 @@ from .lbfgs import lbfgs
 from .marginal import negative_log_marginal
 from .multistart import best_of_starts
 from .prefit import prefit_start
-from .results import FitResult, warn_if_unmoved
+from .results import FitResult, restore_best_point, warn_if_unmoved
 
 __all__ = ["exact_mll_loss", "fit_exact"]
 
@@ -147,12 +146,8 @@ def fit_exact(
         if not losses:  # the start itself is not finite: nothing to keep
             raise
         # a step (e.g. a line-search trial) left the finite region: keep the best point evaluated so far
-        with torch.no_grad():
-            for p, value in zip(params, best):
-                p.copy_(value)
-        warnings.warn(f"fit_exact: a step at evaluation {len(losses) + 1} made the marginal likelihood non-finite ({err}); "
-                      f"stopped there and kept the best point evaluated so far (loss {min(losses):.6g})",
-                      RuntimeWarning, stacklevel=2)
+        restore_best_point(params, best, losses, f"fit_exact: a step at evaluation {len(losses) + 1} made the marginal "
+                           f"likelihood non-finite ({err})")
     warn_if_unmoved(losses, "fit_exact")
     if check_bounds:
         warn_at_bounds(model.structure)

@@ -164,21 +164,23 @@ def entry_standard_errors(model: ExactPHSModel) -> dict[str, tuple[float, float]
     params = [p for _, p in named]
     base = getattr(model.structure, "original", model.structure)
     constraints = {name: c for name, _, c in structure_parameters(model.structure)}
-    values: list[tuple[str, Tensor]] = []
+    values: list[tuple[str, Tensor, tuple[Tensor | None, ...]]] = []  # (label, value, its gradients)
     with torch.enable_grad():
+
+        def add(label: str, value: Tensor) -> None:
+            values.append((label, value, torch.autograd.grad(value, params, retain_graph=True, allow_unused=True)))
+
         if isinstance(base, PHSStructure):
-            values += [(label, v) for label, v, _ in named_entries(base)[0]]
-        covered = {id(p) for _, v in values for p, g in zip(params, _grads(v, params)) if g is not None}
+            for label, v, _ in named_entries(base)[0]:
+                add(label, v)
+        covered = {id(p) for _, _, grads in values for p, g in zip(params, grads) if g is not None}
         for name, p in named:  # parameters of modules of the state: their constrained values, element by element
             if id(p) not in covered:
                 c = constraints.get(name)
                 flat = (p if c is None else c.transform(p)).reshape(-1)
-                values += [(f"{name}[{i}]" if p.numel() > 1 else name, flat[i]) for i in range(p.numel())]
-        D = torch.stack([torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1) for g, p in zip(_grads(v, params), params)])
-                         for _, v in values])
+                for i in range(p.numel()):
+                    add(f"{name}[{i}]" if p.numel() > 1 else name, flat[i])
+    D = torch.stack([torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1) for g, p in zip(grads, params)])
+                     for _, _, grads in values])
     se = (D @ cov @ D.T).diagonal().clamp_min(0).sqrt()
-    return {label: (float(v.detach()), float(e)) for (label, v), e in zip(values, se)}
-
-
-def _grads(value: Tensor, params: list[torch.nn.Parameter]) -> tuple[Tensor | None, ...]:
-    return torch.autograd.grad(value, params, retain_graph=True, allow_unused=True)
+    return {label: (float(v.detach()), float(e)) for (label, v, _), e in zip(values, se)}

@@ -20,7 +20,6 @@ reported in a warning.
 
 from __future__ import annotations
 
-import itertools
 import math
 import time
 import warnings
@@ -31,6 +30,7 @@ import torch
 from gpytorch.likelihoods import FixedNoiseGaussianLikelihood
 from torch import Tensor, nn
 
+from ..models.polynomial import monomial_gradients, monomial_powers
 from ..structure import PHSStructure, entry_labels
 
 __all__ = ["PrefitResult", "field_jacobian", "polynomial_gradients", "prefit_start", "prefit_structure", "structure_parameters"]
@@ -45,20 +45,9 @@ def structure_parameters(structure: nn.Module) -> list[tuple[str, nn.Parameter, 
 
 
 def polynomial_gradients(z: Tensor, degree: int) -> Tensor:
-    r"""Gradients (w.r.t. z) of all monomials of degree 1..d of ``z (N, n)``: ``(N, K, n)``."""
-    N, n = z.shape
-    cols = []
-    for d in range(1, degree + 1):
-        for combo in itertools.combinations_with_replacement(range(n), d):
-            powers = torch.bincount(torch.tensor(combo), minlength=n)
-            g = z.new_zeros(N, n)
-            for i in range(n):
-                if powers[i]:
-                    lowered = powers.clone()
-                    lowered[i] -= 1
-                    g[:, i] = powers[i] * torch.prod(z ** lowered.to(z), -1)
-            cols.append(g)
-    return torch.stack(cols, 1)
+    r"""Gradients (w.r.t. z) of all monomials of degree 1..d of ``z (N, n)``: ``(N, K, n)``
+    (:func:`~phs_torch.models.polynomial.monomial_gradients`, in its monomial order)."""
+    return monomial_gradients(z, monomial_powers(z.shape[-1], degree).to(z.device))
 
 
 @dataclass

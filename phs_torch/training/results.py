@@ -5,7 +5,10 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass, field
 
-__all__ = ["FitResult", "VariationalFitResult", "warn_if_unmoved"]
+import torch
+from torch import Tensor
+
+__all__ = ["FitResult", "VariationalFitResult", "restore_best_point", "warn_if_unmoved"]
 
 
 def warn_if_unmoved(losses: list[float], name: str) -> None:
@@ -18,6 +21,16 @@ def warn_if_unmoved(losses: list[float], name: str) -> None:
             RuntimeWarning,
             stacklevel=3,
         )
+
+
+def restore_best_point(params: list[torch.nn.Parameter], best: list[Tensor], losses: list[float], message: str) -> None:
+    """After a failed optimiser step: set ``params`` back to ``best`` (their values at the lowest of ``losses``)
+    and warn with ``message`` (what failed) plus where the fit stopped and the loss it kept."""
+    with torch.no_grad():
+        for p, value in zip(params, best):
+            p.copy_(value)
+    warnings.warn(f"{message}; stopped there and kept the best point evaluated so far (loss {min(losses):.6g})",
+                  RuntimeWarning, stacklevel=3)
 
 
 @dataclass
