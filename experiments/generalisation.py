@@ -227,6 +227,8 @@ RECIPES: dict[str, Callable[[Case, list, int], Fitted]] = {
     "identify-given": lambda c, tr, s: recipe_identify(c, tr, s, {"start": "given"}),
     "identify-noiter": lambda c, tr, s: recipe_identify(c, tr, s, {"iterate": False}),
     "identify-point": lambda c, tr, s: recipe_identify(c, tr, s, posterior=None),
+    "identify-scale": lambda c, tr, s: recipe_identify(c, tr, s, {"noise_scale": "learned"}),
+    "identify-m72": lambda c, tr, s: recipe_identify(c, tr, s, {"time_kernel": "matern72"}),
     "identify-hypermix": recipe_identify_hypermix,
     # explicit polynomial basis functions of H (vague weights; learned weight variances per degree)
     "identify-basis2": lambda c, tr, s: recipe_identify(c, tr, s, {"basis_degree": 2}),
@@ -462,8 +464,11 @@ def summarise(results: dict, recipes: list[str]) -> None:
         for where in ("inside", "outside"):
             means = [_mean([r[f"coverage_{where}"]["0.95"] for r in runs]) for runs in rows]
             mins = [min(r[f"coverage_{where}"]["0.95"] for r in runs) for runs in rows]
-            ok = sum(1 for m, lo in zip(means, mins) if 0.9 <= m <= 0.98 and lo >= 0.8)
-            print(f"{rec:<22} {where:<8} mean {100 * _mean(means):5.1f}  ok {ok}/{len(rows)}")
+            ok = [0.9 <= m <= 0.98 and lo >= 0.8 for m, lo in zip(means, mins)]
+            levels = [all(abs(_mean([r[f"coverage_{where}"][f"{lv:g}"] for r in runs]) - lv) <= 0.07 for lv in LEVELS[:-1])
+                      for runs in rows]
+            print(f"{rec:<22} {where:<8} mean {100 * _mean(means):5.1f}  ok {sum(ok)}/{len(rows)}, also 50/80/90 % "
+                  f"within 7 points: {sum(a and b for a, b in zip(ok, levels))}/{len(rows)}")
 
 
 def markdown(results: dict, recipes: list[str]) -> None:
@@ -495,7 +500,8 @@ def markdown(results: dict, recipes: list[str]) -> None:
             size = f"{case.n}, {case.m}" if rec == main_recipe else ""
             print(f"| {label} | {size} | {rec} | {100 * worst:.1f} % | {h[0]:.3f} / {h[1]:.3f} | {tr[0]:.3f} / {tr[1]:.3f} "
                   f"| {cov} | {ratio} |")
-    print("\n| recipe | coverage inside 50 / 80 / 90 / 95 % | outside 50 / 80 / 90 / 95 % | systems ok (in / out) "
+    print("\n| recipe | coverage inside 50 / 80 / 90 / 95 % | outside 50 / 80 / 90 / 95 % | systems ok in / out "
+          "(95 %: mean in 90-98, no seed < 80; in brackets also 50 / 80 / 90 % within 7 points) "
           "| H rel RMSE in (mean) | traj nRMSE in (mean) | worst entry error |")
     print("|---|---|---|---|---|---|---|")
     for rec in recipes:
@@ -508,7 +514,10 @@ def markdown(results: dict, recipes: list[str]) -> None:
                                     for lv in LEVELS))
             means = [_mean([r[f"coverage_{where}"]["0.95"] for r in runs]) for runs in rows]
             mins = [min(r[f"coverage_{where}"]["0.95"] for r in runs) for runs in rows]
-            oks.append(sum(1 for m, lo in zip(means, mins) if 0.9 <= m <= 0.98 and lo >= 0.8))
+            others = [all(abs(_mean([r[f"coverage_{where}"][f"{lv:g}"] for r in runs]) - lv) <= 0.07 for lv in LEVELS[:-1])
+                      for runs in rows]
+            ok = [0.9 <= m <= 0.98 and lo >= 0.8 for m, lo in zip(means, mins)]
+            oks.append(f"{sum(ok)} ({sum(a and b for a, b in zip(ok, others))})")
         h = _mean([_mean([r["H_rel_rmse_inside"] for r in runs]) for runs in rows])
         tr = _mean([_mean([r["traj_nrmse_inside"] for r in runs]) for runs in rows])
         worst = max(e for runs in rows for r in runs for e in r["entry_errors"].values())

@@ -36,6 +36,7 @@ from phs_torch import (
     select_inducing_points,
 )
 from phs_torch.compat import Hyp, Model
+from phs_torch.derivatives import estimate_derivatives_matern
 from phs_torch.noise import DenseNoiseGaussianLikelihood
 from phs_torch.training import identify
 from phs_torch.dynamics import RecordedInput
@@ -201,9 +202,11 @@ CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
     ("compat trajectory u NaN", lambda: compat_model().pred_trajectory(T.numpy()[:5], np.array([1.0, 0.0]), u=lambda t: np.inf),
      ValueError, r"`u\(t\)` returned a non-finite value"),
     # identify and its pieces
-    ("identify time kernel", lambda: identify(T, X, magnet(), U, time_kernel="rbf"), ValueError, r"`time_kernel` must be 'matern52' or 'se'"),
+    ("identify time kernel", lambda: identify(T, X, magnet(), U, time_kernel="rbf"), ValueError, r"`time_kernel` must be 'matern52', 'matern72' or 'se'"),
     ("identify noise model", lambda: identify(T, X, magnet(), U, noise="full"), ValueError, r"`noise` must be 'errors_in_variables'"),
     ("identify start", lambda: identify(T, X, magnet(), U, start="random"), ValueError, r"`start` must be 'prefit' or 'given'"),
+    ("identify noise scale", lambda: identify(T, X, magnet(), U, noise_scale="auto"), ValueError, r"`noise_scale` must be 'fixed' or 'learned'"),
+    ("matern time-GP kind", lambda: estimate_derivatives_matern(T, X, kind="matern32"), ValueError, r"`kind` must be 'matern52' or 'matern72'"),
     ("identify coarse points", lambda: identify(T, X, magnet(), U, coarse_points=5), ValueError, r"`coarse_points` must be an integer >= 10"),
     ("identify without u", lambda: identify(T, X, magnet()), ValueError, r"`u`: the structure has m = 1 input"),
     ("identify u rows", lambda: identify(T, X, magnet(), U[:-1]), ValueError, r"`u` must hold one \(1,\) input per observation"),

@@ -47,7 +47,7 @@ def test_joint_posterior_matches_monte_carlo():
         assert float((emp - ref).norm() / ref.norm()) < 0.1
 
 
-@pytest.mark.parametrize("kind", ["se", "matern52"])
+@pytest.mark.parametrize("kind", ["se", "matern52", "matern72"])
 def test_kernel_derivatives_against_autograd(kind):
     tau = torch.linspace(-2, 2, 41, dtype=D64).requires_grad_(True)
     k, k1, mk2 = stationary_terms(kind, tau, torch.tensor(0.8, dtype=D64), torch.tensor(1.7, dtype=D64))
@@ -90,6 +90,31 @@ def test_dense_noise_likelihood_adds_the_fixed_covariance_at_the_training_output
     plain.load_state_dict({k: v for k, v in model.state_dict().items() if "fixed_covariance" not in k}, strict=False)
     K = model.training_covariance() - Sigma - model.likelihood.noise * torch.eye(10, dtype=D64)
     assert torch.allclose(K, plain.covar_module(x).to_dense(), atol=1e-10)
+
+
+def test_dense_noise_scale_is_learned_by_the_marginal_likelihood():
+    """Derivatives of a harmonic oscillator with noise drawn from c Sigma (c = 0.3, Sigma dense, correlated along
+    the trajectory): the learned scale recovers c, and the noise at the training outputs is c Sigma + s0^2 I."""
+    gen = torch.Generator().manual_seed(3)
+    N, c_true = 150, 0.3
+    th = torch.linspace(0, 4 * math.pi, N, dtype=D64)
+    x = torch.stack([1.5 * torch.cos(th), 1.5 * torch.sin(th)], -1)
+    dx = x @ torch.tensor(J2, dtype=D64).T  # J grad H, H = |x|^2 / 2
+    lag = (torch.arange(N)[:, None] - torch.arange(N)[None]).abs().to(D64)
+    Sigma = torch.kron(0.05 * torch.exp(-lag / 4), torch.eye(2, dtype=D64))  # point-major (N 2, N 2)
+    e = torch.linalg.cholesky(c_true * Sigma) @ torch.randn(2 * N, generator=gen, dtype=D64)
+    model = ExactPHSModel(x, dx + e.view(N, 2), PHSStructure(2, J=J2),
+                          likelihood=DenseNoiseGaussianLikelihood(Sigma, learn_scale=True))
+    with torch.no_grad():
+        model.likelihood.noise = 1e-4
+    assert float(model.likelihood.covariance_scale) == 1.0  # the start
+    fit_exact(model, check_bounds=False, start="given")
+    c = float(model.likelihood.covariance_scale.detach())
+    assert abs(c - c_true) < 0.3 * c_true, c
+    noise = model.likelihood._shaped_noise_covar(torch.Size([2 * N])).to_dense()
+    assert torch.allclose(noise, c * Sigma + model.likelihood.noise.detach() * torch.eye(2 * N, dtype=D64), atol=1e-12)
+    fixed = DenseNoiseGaussianLikelihood(Sigma)
+    assert float(fixed.covariance_scale) == 1.0 and not any("scale" in k for k, _ in fixed.named_parameters())
 
 
 def test_standardised_structure_is_a_congruence():

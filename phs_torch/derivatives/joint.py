@@ -45,13 +45,16 @@ class TimeGPJoint:
 
 
 def stationary_terms(kind: str, tau: Tensor, ell: Tensor, sf2: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    r""":math:`k(\tau), k'(\tau), -k''(\tau)` of the ``"se"`` or ``"matern52"`` kernel for lags ``tau (..., N, M)``
-    and lengthscales / variances broadcastable to it.
+    r""":math:`k(\tau), k'(\tau), -k''(\tau)` of the ``"se"``, ``"matern52"`` or ``"matern72"`` kernel for lags
+    ``tau (..., N, M)`` and lengthscales / variances broadcastable to it.
 
     SE: :math:`k = s_f^2 e^{-\tau^2/(2l^2)}`. Matern 5/2 (:math:`a = \sqrt5/l`, polynomial spectral
     tails, twice mean-square differentiable): :math:`k = s_f^2 (1 + a|\tau| + a^2\tau^2/3) e^{-a|\tau|}`,
     :math:`k' = -\tfrac{s_f^2 a^2}{3}\tau(1 + a|\tau|)e^{-a|\tau|}`,
-    :math:`-k'' = \tfrac{s_f^2 a^2}{3}(1 + a|\tau| - a^2\tau^2)e^{-a|\tau|}`."""
+    :math:`-k'' = \tfrac{s_f^2 a^2}{3}(1 + a|\tau| - a^2\tau^2)e^{-a|\tau|}`. Matern 7/2 (:math:`a = \sqrt7/l`,
+    three times mean-square differentiable): :math:`k = s_f^2 (1 + a|\tau| + \tfrac25 a^2\tau^2 + \tfrac1{15}a^3|\tau|^3)
+    e^{-a|\tau|}`, :math:`k' = -\tfrac{s_f^2 a^2}{15}\tau(3 + 3a|\tau| + a^2\tau^2)e^{-a|\tau|}`,
+    :math:`-k'' = \tfrac{s_f^2 a^2}{15}(3 + 3a|\tau| - a^3|\tau|^3)e^{-a|\tau|}` (Rasmussen & Williams 2006, Sec. 4.2.1)."""
     if kind == "se":
         k = sf2 * torch.exp(-0.5 * tau.pow(2) / ell.pow(2))
         return k, -tau / ell.pow(2) * k, (1.0 / ell.pow(2) - tau.pow(2) / ell.pow(4)) * k
@@ -61,7 +64,14 @@ def stationary_terms(kind: str, tau: Tensor, ell: Tensor, sf2: Tensor) -> tuple[
         e = torch.exp(-a * r)
         c = sf2 * a.pow(2) / 3
         return sf2 * (1 + a * r + a.pow(2) * r.pow(2) / 3) * e, -c * tau * (1 + a * r) * e, c * (1 + a * r - a.pow(2) * r.pow(2)) * e
-    raise ValueError(f"`kind` must be 'se' or 'matern52'; got {kind!r}")
+    if kind == "matern72":
+        a = math.sqrt(7.0) / ell
+        r = tau.abs()
+        e = torch.exp(-a * r)
+        c = sf2 * a.pow(2) / 15
+        k = sf2 * (1 + a * r + 0.4 * a.pow(2) * r.pow(2) + a.pow(3) * r.pow(3) / 15) * e
+        return k, -c * tau * (3 + 3 * a * r + a.pow(2) * r.pow(2)) * e, c * (3 + 3 * a * r - a.pow(3) * r.pow(3)) * e
+    raise ValueError(f"`kind` must be 'se', 'matern52' or 'matern72'; got {kind!r}")
 
 
 def joint_posterior(kind: str, s: Tensor, y: Tensor, ell: Tensor, sf2: Tensor, s2: Tensor, c: Tensor) -> dict[str, Tensor]:

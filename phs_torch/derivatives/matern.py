@@ -89,19 +89,22 @@ def _fit_se(s: Tensor, y: Tensor, max_iter: int) -> _Hyper:
     return best
 
 
-def _fit_matern(s: Tensor, y: Tensor, max_iter: int) -> _Hyper:
-    """The Matern-5/2 hyperparameters from the SE fit, with the SE noise variance held."""
+def _fit_matern(s: Tensor, y: Tensor, max_iter: int, kind: str = "matern52") -> _Hyper:
+    """The Matern hyperparameters from the SE fit, with the SE noise variance held."""
     p = _fit_se(s, y, max_iter)
     p.log_s2.requires_grad_(False)
-    _optimise("matern52", p, s, y, max_iter)
+    _optimise(kind, p, s, y, max_iter)
     return p
 
 
-def estimate_derivatives_matern(t: Any, x: Any, *, max_iter: int = 100,
-                                dtype: torch.dtype = torch.float64) -> tuple[DerivativeEstimate, TimeGPJoint]:
+def estimate_derivatives_matern(t: Any, x: Any, *, max_iter: int = 100, dtype: torch.dtype = torch.float64,
+                                kind: str = "matern52") -> tuple[DerivativeEstimate, TimeGPJoint]:
     """Derivative estimates of the trajectories ``t`` (list of ``(N_k,)``) / ``x`` (list of ``(N_k, n)``) by a
-    Matern-5/2 time-GP (see the module doc): the :class:`DerivativeEstimate` (marginal variances and the
-    per-component ``dx_cov``) and its :class:`~phs_torch.derivatives.joint.TimeGPJoint`, in the data's units."""
+    Matern time-GP (see the module doc; ``kind``: ``"matern52"`` or the smoother ``"matern72"``): the
+    :class:`DerivativeEstimate` (marginal variances and the per-component ``dx_cov``) and its
+    :class:`~phs_torch.derivatives.joint.TimeGPJoint`, in the data's units."""
+    if kind not in ("matern52", "matern72"):
+        raise ValueError(f"`kind` must be 'matern52' or 'matern72'; got {kind!r}")
     ts, xs = validated_trajectories(t, x, dtype, None)
     smoothed, hypers, covs = [], [], []
     joint = TimeGPJoint([], [], [])
@@ -111,10 +114,10 @@ def estimate_derivatives_matern(t: Any, x: Any, *, max_iter: int = 100,
         sd = torch.where(sd > 0, sd, torch.ones_like(sd))
         s, y = (tk - tk[0]) / T, ((xk - mu) / sd).mT.contiguous()
         step = -(-s.numel() // _MAX_FIT_POINTS)
-        p = _fit_matern(s[::step], y[:, ::step], max_iter)
+        p = _fit_matern(s[::step], y[:, ::step], max_iter, kind)
         with torch.no_grad():
             ell, sf2, s2, c = p.values()
-            post = joint_posterior("matern52", s, y, ell, sf2, s2, c)
+            post = joint_posterior(kind, s, y, ell, sf2, s2, c)
         rate = sd / T
         cxx = sd.square()[:, None, None] * post["Cxx"]
         cdx = (sd * rate)[:, None, None] * post["Cdx"]

@@ -12,13 +12,15 @@ a dense block per trajectory, coupled across components by the Jacobian :math:`J
 field; different trajectories are independent. With :math:`J_f = 0` it is the derivative covariance
 :math:`C_{dd}` alone. :class:`DenseNoiseGaussianLikelihood` adds such a fixed covariance to a learned
 homoscedastic noise inside a gpytorch likelihood (gpytorch has fixed *diagonal* noise only), so the
-exact model factorises :math:`K_{phs} + \Sigma + \sigma_0^2 I` at the cost of a diagonal noise.
+exact model factorises :math:`K_{phs} + c\,\Sigma + \sigma_0^2 I` at the cost of a diagonal noise; the scale
+:math:`c` is 1 or, with ``learn_scale``, a hyperparameter of the marginal likelihood (the time-GP gives the
+error's correlation structure, the regression's own likelihood its size).
 """
 
 from __future__ import annotations
 
 import torch
-from gpytorch.constraints import GreaterThan
+from gpytorch.constraints import GreaterThan, Positive
 from gpytorch.likelihoods import GaussianLikelihood
 from linear_operator.operators import DenseLinearOperator
 from torch import Tensor
@@ -59,25 +61,41 @@ def errors_in_variables_covariance(joint: TimeGPJoint, jacobian: Tensor | None =
 
 
 class DenseNoiseGaussianLikelihood(GaussianLikelihood):
-    r"""Observation noise :math:`\Sigma + \sigma_0^2 I`: a fixed dense :math:`\Sigma` ``(P, P)`` at the training
-    outputs plus a learned homoscedastic :math:`\sigma_0^2` (``noise``). Outputs of another size (test
-    points) get :math:`\sigma_0^2 I` only.
+    r"""Observation noise :math:`c\,\Sigma + \sigma_0^2 I`: a dense :math:`\Sigma` ``(P, P)`` at the training
+    outputs, scaled by :math:`c` (``covariance_scale``: 1, or learned with ``learn_scale``), plus a learned
+    homoscedastic :math:`\sigma_0^2` (``noise``). Outputs of another size (test points) get
+    :math:`\sigma_0^2 I` only.
 
     Args:
         covariance: :math:`\Sigma` ``(P, P)``, symmetric PSD (kept as the buffer ``fixed_covariance``).
         noise_floor: lower bound of :math:`\sigma_0^2`.
+        learn_scale: make :math:`c` a positive hyperparameter (start 1; raw parameter ``raw_covariance_scale``).
     """
 
-    def __init__(self, covariance: Tensor, noise_floor: float = 1e-10) -> None:
+    def __init__(self, covariance: Tensor, noise_floor: float = 1e-10, learn_scale: bool = False) -> None:
         super().__init__(noise_constraint=GreaterThan(noise_floor))
         if covariance.dim() != 2 or covariance.shape[0] != covariance.shape[1]:
             raise ValueError(f"`covariance` must be a square matrix (P, P); got shape {tuple(covariance.shape)}")
         if not bool(torch.isfinite(covariance).all()):
             raise ValueError("`covariance` has NaN/inf entries")
         self.register_buffer("fixed_covariance", covariance.detach().clone())
+        self.learn_scale = bool(learn_scale)
+        if self.learn_scale:
+            constraint = Positive()
+            self.register_parameter("raw_covariance_scale", torch.nn.Parameter(
+                constraint.inverse_transform(torch.ones((), dtype=covariance.dtype, device=covariance.device))))
+            self.register_constraint("raw_covariance_scale", constraint)
+
+    @property
+    def covariance_scale(self) -> Tensor:
+        """The scale :math:`c` of the dense covariance (a 0-d tensor; 1 unless learned)."""
+        if not self.learn_scale:
+            return torch.ones((), dtype=self.fixed_covariance.dtype, device=self.fixed_covariance.device)
+        return self.raw_covariance_scale_constraint.transform(self.raw_covariance_scale)
 
     def _shaped_noise_covar(self, base_shape: torch.Size, *params, **kwargs):  # gpytorch's hook for the noise
         res = super()._shaped_noise_covar(base_shape, *params, **kwargs)
         if base_shape[-1] == self.fixed_covariance.shape[-1]:
-            res = res + DenseLinearOperator(self.fixed_covariance)
+            dense = self.fixed_covariance if not self.learn_scale else self.covariance_scale * self.fixed_covariance
+            res = res + DenseLinearOperator(dense)
         return res

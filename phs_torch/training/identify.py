@@ -98,7 +98,7 @@ def _thinned_rows(estimate: DerivativeEstimate, points: int) -> Tensor:
     return torch.cat([torch.nonzero(estimate.trajectory == k).reshape(-1)[::step] for k in range(estimate.num_trajectories)])
 
 
-TimeKernel = Literal["matern52", "se"]
+TimeKernel = Literal["matern52", "matern72", "se"]
 NoiseModel = Literal["errors_in_variables", "derivatives", "diagonal"]
 
 
@@ -106,7 +106,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
              max_iter: int = 200, tolerance: float = 1e-9, warn_rel_std: float = 0.25, disagreement: float = 3.0,
              time_kernel: TimeKernel = "matern52", noise: NoiseModel = "errors_in_variables", start: Literal["prefit", "given"] = "prefit",
              iterate: bool = True, basis_degree: int | None = None, basis_variance: float = 1e4,
-             learn_basis_variance: bool = False) -> Identification:
+             learn_basis_variance: bool = False, noise_scale: Literal["fixed", "learned"] = "fixed") -> Identification:
     """Identify H and the learnable entries of ``structure`` from trajectories (see the module doc).
 
     Args:
@@ -121,10 +121,15 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         disagreement: warn when the GP fit and the pre-fit of an entry differ by more than this factor.
 
     The levers of the recipe (each measured on the generalisation suite; the defaults are the best):
-        time_kernel: ``"matern52"`` or ``"se"`` (the SE time-GP of :func:`~phs_torch.derivatives.estimate_derivatives`).
+        time_kernel: ``"matern52"``, ``"matern72"`` (smoother) or ``"se"`` (the SE time-GP of
+            :func:`~phs_torch.derivatives.estimate_derivatives`).
         noise: ``"errors_in_variables"`` (the joint error model with the vector field's Jacobian),
             ``"derivatives"`` (the dense derivative covariance ``C_dd`` alone) or ``"diagonal"`` (the
             derivatives' marginal variances), each plus a learned i.i.d. part.
+        noise_scale: ``"fixed"`` (the error model's covariance as it is) or ``"learned"`` (times a scale that
+            the marginal likelihood learns; it shrinks the scale to 0.2-0.5 and the bands then under-cover, on
+            the generalisation suite 74 % at a nominal 95 %, because the GP absorbs part of a noise that is
+            correlated along the trajectory).
         start: ``"prefit"`` (the polynomial-H pre-fit sets the learnable entries) or ``"given"`` (the
             structure's own values; the pre-fit still runs for its warnings and Jacobian).
         iterate: take the noise's Jacobian from the first GP fit (True) or from the pre-fit (False).
@@ -141,10 +146,12 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
     """
     began = time.perf_counter()
     coarse_points = check_int(coarse_points, "coarse_points", minimum=10)
-    if time_kernel not in ("matern52", "se"):
-        raise ValueError(f"`time_kernel` must be 'matern52' or 'se'; got {time_kernel!r}")
+    if time_kernel not in ("matern52", "matern72", "se"):
+        raise ValueError(f"`time_kernel` must be 'matern52', 'matern72' or 'se'; got {time_kernel!r}")
     if noise not in ("errors_in_variables", "derivatives", "diagonal"):
         raise ValueError(f"`noise` must be 'errors_in_variables', 'derivatives' or 'diagonal'; got {noise!r}")
+    if noise_scale not in ("fixed", "learned"):
+        raise ValueError(f"`noise_scale` must be 'fixed' or 'learned'; got {noise_scale!r}")
     if start not in ("prefit", "given"):
         raise ValueError(f"`start` must be 'prefit' or 'given'; got {start!r}")
     if basis_degree is not None:
@@ -154,8 +161,8 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
     info: dict[str, Any] = {}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if time_kernel == "matern52":
-            estimate, joint = estimate_derivatives_matern(t, x)
+        if time_kernel in ("matern52", "matern72"):
+            estimate, joint = estimate_derivatives_matern(t, x, kind=time_kernel)
         elif time_kernel == "se":
             estimate = estimate_derivatives(t, x)
             joint = se_joint(estimate)
@@ -188,7 +195,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
                 idx = (rows[:, None] * n + torch.arange(n, device=rows.device)).reshape(-1)
                 Sigma = Sigma[idx][:, idx]
             model = ExactPHSModel(X[sel], DX[sel], StandardisedStructure(structure, st), None if U is None else U[sel],
-                                  likelihood=DenseNoiseGaussianLikelihood(Sigma))
+                                  likelihood=DenseNoiseGaussianLikelihood(Sigma, learn_scale=noise_scale == "learned"))
             with torch.no_grad():
                 model.likelihood.noise = 1e-2 * Sigma.diagonal().mean()
             return model
