@@ -1,4 +1,4 @@
-r"""Time-GP derivative estimates with a Matern-5/2 kernel and their joint error model.
+r"""Time-GP derivative estimates with a Matern-5/2 or -7/2 kernel and their joint error model.
 
 Same model as :func:`~phs_torch.derivatives.estimate_derivatives` (per trajectory and component
 :math:`x_j(t) = c_j + f_j(t) + \varepsilon`, hyperparameters by the exact marginal likelihood on
@@ -6,7 +6,11 @@ standardised data, several starting lengthscales), but the posterior uses the Ma
 (:func:`~phs_torch.derivatives.joint.stationary_terms`). Why: trajectories of nonlinear systems carry
 harmonics that an SE prior with the fitted lengthscale deems super-exponentially unlikely, so the SE
 posterior is far too sure of its derivatives (their whitened errors had mean squares of 20-20000
-instead of 1 on systems other than the magnet); the Matern spectrum has polynomial tails.
+instead of 1 on systems other than the magnet); the Matern spectrum has polynomial tails. Trajectories of
+ODEs are smoother than Matern draws, so the Matern posterior overstates their errors instead: the mean
+squared derivative error over the posterior variance has medians 0.46-0.53 (Matern-5/2) and 0.49-0.66
+(Matern-7/2) on the eight systems of :mod:`phs_torch.systems.suite` (``experiments/time_gp_errors.py``);
+:func:`~phs_torch.training.identify` uses the Matern-7/2 kernel.
 
 Recipe (measured on the generalisation suite, README): fit an SE time-GP on at most 150 points per
 trajectory from three lengthscale starts (3, 10, 30 sample steps; the best per component), then the
