@@ -25,7 +25,7 @@ Recipes:
 * ``plain``: the plain reference (also added by ``--plain``; no bands);
 * ``identify``: ``phs_torch.training.identify`` with bands from ``phs_torch.bands.sample_identified``;
 * the lever study, ``identify`` with one lever switched: ``identify-se`` (SE time-GP instead of
-  Matern-7/2), ``identify-m52`` (Matern-5/2, the default before the Matern-7/2), ``identify-scale`` (the
+  Matern-5/2), ``identify-m72`` (the smoother Matern-7/2 time-GP), ``identify-scale`` (the
   error model's covariance times a scale learned by the marginal likelihood), ``identify-cdd`` (derivative covariance without the errors-in-variables terms),
   ``identify-diag`` (marginal derivative variances only), ``identify-given`` (the case's start instead
   of the polynomial pre-fit), ``identify-noiter`` (the pre-fit's Jacobian in the noise),
@@ -229,7 +229,7 @@ RECIPES: dict[str, Callable[[Case, list, int], Fitted]] = {
     "identify-noiter": lambda c, tr, s: recipe_identify(c, tr, s, {"iterate": False}),
     "identify-point": lambda c, tr, s: recipe_identify(c, tr, s, posterior=None),
     "identify-scale": lambda c, tr, s: recipe_identify(c, tr, s, {"noise_scale": "learned"}),
-    "identify-m52": lambda c, tr, s: recipe_identify(c, tr, s, {"time_kernel": "matern52"}),  # the former default
+    "identify-m72": lambda c, tr, s: recipe_identify(c, tr, s, {"time_kernel": "matern72"}),
     "identify-hypermix": recipe_identify_hypermix,
     # explicit polynomial basis functions of H (vague weights; learned weight variances per degree)
     "identify-basis2": lambda c, tr, s: recipe_identify(c, tr, s, {"basis_degree": 2}),

@@ -10,7 +10,7 @@ instead of 1 on systems other than the magnet); the Matern spectrum has polynomi
 ODEs are smoother than Matern draws, so the Matern posterior overstates their errors instead: the mean
 squared derivative error over the posterior variance has medians 0.46-0.53 (Matern-5/2) and 0.49-0.66
 (Matern-7/2) on the eight systems of :mod:`phs_torch.systems.suite` (``experiments/time_gp_errors.py``);
-:func:`~phs_torch.training.identify` uses the Matern-7/2 kernel.
+:func:`~phs_torch.training.identify` uses the Matern-5/2 kernel by default (``time_kernel="matern72"`` for the other).
 
 Recipe (measured on the generalisation suite, README): fit an SE time-GP on at most 150 points per
 trajectory from three lengthscale starts (3, 10, 30 sample steps; the best per component), then the

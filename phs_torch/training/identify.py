@@ -3,12 +3,12 @@ r"""Identification of a port-Hamiltonian system from noisy trajectories, robust 
 :func:`identify` is the recommended path for a system nobody tuned the library for. Every step is a
 default chosen by measurement on the generalisation suite (README, "Generalisation"):
 
-1. **Derivatives and their error model**: a Matern-7/2 time-GP per trajectory
+1. **Derivatives and their error model**: a Matern-5/2 time-GP per trajectory
    (:func:`~phs_torch.derivatives.estimate_derivatives_matern`) gives the smoothed states, the
    derivatives and their *joint* posterior covariances. (Measured on the suite: the SE time-GP's joint
-   covariance rules out the actual errors of nonlinear trajectories, the Matern-5/2 one overstates their
-   variance about 2x, the Matern-7/2 one about 1.6x; its bands are the best calibrated inside the training
-   region and it identifies every entry within 10 %.)
+   covariance rules out the actual errors of nonlinear trajectories; the Matern-5/2 one overstates their
+   variance about 2x, the smoother Matern-7/2 one about 1.6x, whose bands are closer to nominal inside the
+   training region but shorter outside it, and whose fits take more L-BFGS evaluations: README.)
 2. **Units**: states, time and energy are standardised (:class:`~phs_torch.structure.StandardisedStructure`),
    so that the fit is the same in any units; predictions are converted back.
 3. **Start**: the learnable J/R/G entries start at a polynomial-H pre-fit
@@ -107,7 +107,7 @@ NoiseModel = Literal["errors_in_variables", "derivatives", "diagonal"]
 
 def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: int = 4, coarse_points: int = 150,
              max_iter: int = 200, tolerance: float = 1e-9, warn_rel_std: float = 0.25, disagreement: float = 3.0,
-             time_kernel: TimeKernel = "matern72", noise: NoiseModel = "errors_in_variables", start: Literal["prefit", "given"] = "prefit",
+             time_kernel: TimeKernel = "matern52", noise: NoiseModel = "errors_in_variables", start: Literal["prefit", "given"] = "prefit",
              iterate: bool = True, basis_degree: int | None = None, basis_variance: float = 1e4,
              learn_basis_variance: bool = False, noise_scale: Literal["fixed", "learned"] = "fixed") -> Identification:
     """Identify H and the learnable entries of ``structure`` from trajectories (see the module doc).
@@ -123,9 +123,10 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         warn_rel_std: warn about entries whose pre-fit relative standard error exceeds this.
         disagreement: warn when the GP fit and the pre-fit of an entry differ by more than this factor.
 
-    The levers of the recipe (each measured on the generalisation suite; the defaults are the best):
-        time_kernel: ``"matern72"`` (default), ``"matern52"`` (rougher: more conservative derivative variances)
-            or ``"se"`` (the SE time-GP of :func:`~phs_torch.derivatives.estimate_derivatives`).
+    The levers of the recipe (each measured on the generalisation suite, which chose the defaults; README):
+        time_kernel: ``"matern52"`` (default), ``"matern72"`` (smoother: derivative variances less
+            conservative, bands narrower) or ``"se"`` (the SE time-GP of
+            :func:`~phs_torch.derivatives.estimate_derivatives`).
         noise: ``"errors_in_variables"`` (the joint error model with the vector field's Jacobian),
             ``"derivatives"`` (the dense derivative covariance ``C_dd`` alone) or ``"diagonal"`` (the
             derivatives' marginal variances), each plus a learned i.i.d. part.
