@@ -219,6 +219,31 @@ def test_identify_learns_the_damping_and_h(identified):
     assert samples.shape == (101, 32, 2) and float(((xtrue >= lo) & (xtrue <= hi)).double().mean()) > 0.8
 
 
+def test_identification_computes_its_laplace_approximation_once(identified, monkeypatch):
+    """The bands and the standard errors share one Hessian, and the shared covariance gives the same standard
+    errors as a fresh, independent computation."""
+    import sys
+
+    from phs_torch.training import entry_standard_errors, laplace_structure
+
+    _, _, _, s, ident = identified
+    fresh = type(ident)(ident.model, ident.structure, ident.standardisation, ident.estimate)
+    calls = []
+    monkeypatch.setattr(sys.modules["phs_torch.training.identify"], "laplace_structure",
+                        lambda m: calls.append(1) or laplace_structure(m))
+    x0, tt = torch.tensor([1.0, 0.0], dtype=D64), torch.linspace(0, 2, 11, dtype=D64)
+    first = sample_identified(fresh, x0, tt, num_samples=4, seed=0)
+    again = sample_identified(fresh, x0, tt, num_samples=4, seed=0)
+    shared = fresh.entry_standard_errors()
+    assert len(calls) == 1 and fresh.structure_posterior() is fresh.structure_posterior()
+    assert torch.equal(first, again)
+    independent = entry_standard_errors(ident.model)
+    assert shared.keys() == independent.keys() and len(shared) == 1
+    for key, (value, se) in independent.items():
+        assert shared[key][0] == value == pytest.approx(float(s.dissipation()[1, 1]))
+        assert se > 0 and shared[key][1] == pytest.approx(se, rel=1e-12)
+
+
 @pytest.mark.parametrize("a, s", [(1e8, 1e3), (1e-3, 1e3), (1e3, 1e-3)])
 def test_identify_is_unit_invariant(identified, a, s):
     """x scaled by a and t by s: the same damping (J is fixed, so R is relative to it) and H scaled by a^2 / s."""

@@ -31,15 +31,19 @@ def sample_identified(ident: Identification, x0: Any, t: Any, u: InputSignal = N
     structure is constant (falling back to the point estimate where its Hessian is not positive
     definite), None always uses the point estimate, ``"laplace"`` insists."""
     model, st = ident.model, ident.standardisation
-    if structure_posterior == "auto":
+    auto = structure_posterior == "auto"
+    if auto:
         structure_posterior = "laplace" if model.structure.is_constant else None
-    try:
-        paths = sample_hamiltonians(model, num_samples, seed=seed, num_features=num_features,
-                                    structure_posterior=structure_posterior)
-    except ValueError:
-        if structure_posterior != "laplace" or not model.structure.is_constant:
-            raise
-        paths = sample_hamiltonians(model, num_samples, seed=seed, num_features=num_features)
+    posterior = structure_posterior
+    if structure_posterior == "laplace":  # the Identification's cached approximation (one Hessian per fit)
+        try:
+            posterior = ident.structure_posterior()
+        except ValueError:
+            if not auto:
+                raise
+            posterior = None  # "auto": the point estimate where the Hessian is not positive definite
+    paths = sample_hamiltonians(model, num_samples, seed=seed, num_features=num_features,
+                                structure_posterior=posterior)
     x0 = torch.as_tensor(x0, dtype=torch.float64)
     bands = sample_rollout(paths, st.states(x0), torch.as_tensor(t, dtype=torch.float64) / st.T, ident.model_input(u),
                            energy=None, rtol=rtol, atol=atol)

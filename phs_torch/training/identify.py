@@ -50,7 +50,7 @@ from ..structure import (
 from ..validation import check_int, check_positive
 from .basis import BasisPrior, basis_marginal_loss, condition_on_basis
 from .exact import fit_exact
-from .laplace import entry_standard_errors
+from .laplace import StructurePosterior, entry_standard_errors, laplace_structure
 from .prefit import field_jacobian, prefit_structure, structure_parameters
 
 __all__ = ["Identification", "identify"]
@@ -69,6 +69,15 @@ class Identification:
     warnings: list[str] = field(default_factory=list)
     seconds: float = 0.0
     info: dict[str, Any] = field(default_factory=dict)
+    _posterior: StructurePosterior | None = field(default=None, init=False, repr=False)
+
+    def structure_posterior(self) -> StructurePosterior:
+        """The Laplace approximation of the learned J/R entries (:func:`~phs_torch.training.laplace_structure`,
+        constant structures), computed once for the fitted model and kept (the bands and the standard errors
+        share it). Raises ValueError for a state-dependent structure or a Hessian that is not positive definite."""
+        if self._posterior is None:
+            self._posterior = laplace_structure(self.model)
+        return self._posterior
 
     def hamiltonian(self, x: Tensor) -> Tensor:
         """Posterior-mean H at ``x (M, n)`` in the data's units (up to an additive constant): ``(M,)``."""
@@ -78,7 +87,8 @@ class Identification:
     def entry_standard_errors(self) -> dict[str, tuple[float, float]]:
         """``{entry: (value, standard error)}`` of the learned J/R/G entries in the data's units, from the Laplace
         approximation of the marginal likelihood (:func:`~phs_torch.training.entry_standard_errors`)."""
-        return entry_standard_errors(self.model)
+        posterior = self.structure_posterior() if self.model.structure.is_constant else None
+        return entry_standard_errors(self.model, posterior)
 
     def model_input(self, u: InputSignal) -> InputSignal:
         """An input signal of the data's time as the model's (standardised-time) signal."""

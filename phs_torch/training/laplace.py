@@ -87,19 +87,9 @@ def laplace_structure(model: ExactPHSModel) -> StructurePosterior:
     structure = model.structure
     if not structure.is_constant:
         raise ValueError("`laplace_structure` supports constant J/R structures only")
-    named, hess, idx = _structure_hessian(model)
+    named, covariance = _raw_covariance(model)
     params = [p for _, p in named]
-    sub = hess[idx[:, None], idx[None, :]]
-    eig = torch.linalg.eigvalsh(sub)
-    if bool((eig <= 0).any()):
-        raise ValueError(
-            "the Hessian of the negative marginal likelihood w.r.t. the J/R entries is not positive definite "
-            f"(eigenvalues {eig.tolist()}): the model is not at an interior maximum of the marginal likelihood. Fit it "
-            "first; an entry driven to its bound (e.g. a damping at 0, raw value -> -inf) has a flat likelihood"
-        )
     mean = torch.cat([p.detach().reshape(-1) for p in params])
-    covariance = torch.zeros_like(hess)
-    covariance[idx[:, None], idx[None, :]] = torch.linalg.inv(sub)
     return StructurePosterior(
         names=[name for name, _ in named],
         shapes=[p.shape for p in params],
@@ -142,7 +132,24 @@ def _structure_hessian(model: ExactPHSModel) -> tuple[list[tuple[str, torch.nn.P
     return named, hess, free.nonzero()[:, 0]
 
 
-def entry_standard_errors(model: ExactPHSModel) -> dict[str, tuple[float, float]]:
+def _raw_covariance(model: ExactPHSModel) -> tuple[list[tuple[str, torch.nn.Parameter]], Tensor]:
+    """``(named raw parameters, their Laplace covariance (k, k))``: the inverse Hessian over the entries not
+    at a bound, zero rows and columns for those at a bound."""
+    named, hess, idx = _structure_hessian(model)
+    sub = hess[idx[:, None], idx[None, :]]
+    eig = torch.linalg.eigvalsh(sub)
+    if bool((eig <= 0).any()):
+        raise ValueError(
+            "the Hessian of the negative marginal likelihood w.r.t. the structure entries is not positive definite "
+            f"(eigenvalues {eig.tolist()}): the model is not at an interior maximum of the marginal likelihood. Fit it "
+            "first; an entry driven to its bound (e.g. a damping at 0, raw value -> -inf) has a flat likelihood"
+        )
+    covariance = torch.zeros_like(hess)
+    covariance[idx[:, None], idx[None, :]] = torch.linalg.inv(sub)
+    return named, covariance
+
+
+def entry_standard_errors(model: ExactPHSModel, posterior: StructurePosterior | None = None) -> dict[str, tuple[float, float]]:
     r"""``{entry: (value, standard error)}`` of every learnable J/R/G entry of a fitted exact model.
 
     The Laplace approximation of the marginal likelihood over the raw (unconstrained) parameters,
@@ -151,16 +158,18 @@ def entry_standard_errors(model: ExactPHSModel) -> dict[str, tuple[float, float]
     The library's constant J, R and G modules are reported as matrix entries (``R[2,2]``, named as in the fit
     summary; a wrapper such as a standardised structure reports its user's entries, in the data's units);
     the parameters of a module of the state under their own names (their constrained values). Entries at a
-    bound get 0.
+    bound get 0. ``posterior``: the model's :func:`laplace_structure`, if already computed (its covariance is
+    used instead of a second Hessian).
     """
-    named, hess, idx = _structure_hessian(model)
-    sub = hess[idx[:, None], idx[None, :]]
-    eig = torch.linalg.eigvalsh(sub)
-    if bool((eig <= 0).any()):
-        raise ValueError(f"the Hessian of the negative marginal likelihood w.r.t. the structure entries is not positive "
-                         f"definite (eigenvalues {eig.tolist()}): fit the model first")
-    cov = torch.zeros_like(hess)
-    cov[idx[:, None], idx[None, :]] = torch.linalg.inv(sub)
+    if posterior is None:
+        named, cov = _raw_covariance(model)
+    else:
+        params_by_name = dict(model.structure.named_parameters())
+        named = [(name, params_by_name[name]) for name in posterior.names if name in params_by_name]
+        if len(named) != len(posterior.names):
+            raise ValueError("`posterior` names structure parameters this model does not have: "
+                             f"{[n for n in posterior.names if n not in params_by_name]}")
+        cov = posterior.covariance
     params = [p for _, p in named]
     base = getattr(model.structure, "original", model.structure)
     constraints = {name: c for name, _, c in structure_parameters(model.structure)}
