@@ -141,9 +141,9 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             ``"derivatives"`` (the dense derivative covariance ``C_dd`` alone) or ``"diagonal"`` (the
             derivatives' marginal variances), each plus a learned i.i.d. part.
         noise_scale: ``"fixed"`` (the error model's covariance as it is) or ``"learned"`` (times a scale that
-            the marginal likelihood learns; it shrinks the scale to 0.2-0.5 and the bands then under-cover, on
-            the generalisation suite 74 % at a nominal 95 %, because the GP absorbs part of a noise that is
-            correlated along the trajectory).
+            the marginal likelihood learns; it shrinks the scale to 0.2-0.45 and the bands then under-cover,
+            on the generalisation suite 80 % inside and 76 % outside at a nominal 95 %: the GP prior's bias
+            in H is not in the error model).
         start: ``"prefit"`` (the polynomial-H pre-fit sets the learnable entries) or ``"given"`` (the
             structure's own values; the pre-fit still runs for its warnings and Jacobian).
         iterate: take the noise's Jacobian from the first GP fit (True) or from the pre-fit (False).
