@@ -419,6 +419,18 @@ def _mean(values: list[float]) -> float:
     return sum(values) / len(values) if values else float("nan")
 
 
+def coverage_criteria(rows: list[list[dict]], where: str) -> tuple[list[bool], list[bool]]:
+    """Per system (``rows``: the runs of each system): whether it meets the 95 % criterion (mean coverage in
+    [90, 98] %, no seed below 80 %) and whether it also has the 50 / 80 / 90 % levels within 7 points."""
+    ok, levels = [], []
+    for runs in rows:
+        mean = _mean([r[f"coverage_{where}"]["0.95"] for r in runs])
+        ok.append(0.9 <= mean <= 0.98 and min(r[f"coverage_{where}"]["0.95"] for r in runs) >= 0.8)
+        levels.append(ok[-1] and all(abs(_mean([r[f"coverage_{where}"][f"{lv:g}"] for r in runs]) - lv) <= 0.07
+                                     for lv in LEVELS[:-1]))
+    return ok, levels
+
+
 def summarise(results: dict, recipes: list[str]) -> None:
     systems = list(results)
     print("\n=== identification: worst relative entry error over seeds (entry), entries at a bound / warned")
@@ -464,12 +476,9 @@ def summarise(results: dict, recipes: list[str]) -> None:
             continue
         for where in ("inside", "outside"):
             means = [_mean([r[f"coverage_{where}"]["0.95"] for r in runs]) for runs in rows]
-            mins = [min(r[f"coverage_{where}"]["0.95"] for r in runs) for runs in rows]
-            ok = [0.9 <= m <= 0.98 and lo >= 0.8 for m, lo in zip(means, mins)]
-            levels = [all(abs(_mean([r[f"coverage_{where}"][f"{lv:g}"] for r in runs]) - lv) <= 0.07 for lv in LEVELS[:-1])
-                      for runs in rows]
+            ok, levels = coverage_criteria(rows, where)
             print(f"{rec:<22} {where:<8} mean {100 * _mean(means):5.1f}  ok {sum(ok)}/{len(rows)}, also 50/80/90 % "
-                  f"within 7 points: {sum(a and b for a, b in zip(ok, levels))}/{len(rows)}")
+                  f"within 7 points: {sum(levels)}/{len(rows)}")
 
 
 def markdown(results: dict, recipes: list[str]) -> None:
@@ -513,12 +522,8 @@ def markdown(results: dict, recipes: list[str]) -> None:
         for where in ("inside", "outside"):
             cells.append(" / ".join(f"{100 * _mean([_mean([r[f'coverage_{where}'][f'{lv:g}'] for r in runs]) for runs in rows]):.0f}"
                                     for lv in LEVELS))
-            means = [_mean([r[f"coverage_{where}"]["0.95"] for r in runs]) for runs in rows]
-            mins = [min(r[f"coverage_{where}"]["0.95"] for r in runs) for runs in rows]
-            others = [all(abs(_mean([r[f"coverage_{where}"][f"{lv:g}"] for r in runs]) - lv) <= 0.07 for lv in LEVELS[:-1])
-                      for runs in rows]
-            ok = [0.9 <= m <= 0.98 and lo >= 0.8 for m, lo in zip(means, mins)]
-            oks.append(f"{sum(ok)} ({sum(a and b for a, b in zip(ok, others))})")
+            ok, levels = coverage_criteria(rows, where)
+            oks.append(f"{sum(ok)} ({sum(levels)})")
         h = _mean([_mean([r["H_rel_rmse_inside"] for r in runs]) for runs in rows])
         tr = _mean([_mean([r["traj_nrmse_inside"] for r in runs]) for runs in rows])
         worst = max(e for runs in rows for r in runs for e in r["entry_errors"].values())
