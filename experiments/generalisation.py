@@ -143,7 +143,8 @@ def recipe_previous(case: Case, trajs, seed: int, start: str = "given") -> Fitte
     return library_fitted(model, case, seconds, _python_warnings(caught), {"evaluations": fit.evaluations, "loss": fit.loss})
 
 
-def recipe_identify(case: Case, trajs, seed: int, options: dict | None = None, posterior: str | None = "auto") -> Fitted:
+def recipe_identify(case: Case, trajs, seed: int, options: dict | None = None, posterior: str | None = "auto",
+                    bands: bool = True) -> Fitted:
     """``phs_torch.training.identify`` (the structure is learned in place; its entries are read from
     it afterwards) with bands from ``phs_torch.bands.sample_identified``; ``options`` switch one of its
     levers (keyword arguments of ``identify``), ``posterior`` the J/R treatment of the samples."""
@@ -156,6 +157,8 @@ def recipe_identify(case: Case, trajs, seed: int, options: dict | None = None, p
         from phs_torch.bands import sample_identified
     except ImportError:
         sample_identified = None
+    if not bands:
+        sample_identified = None
     structure = case.make_structure()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -165,7 +168,7 @@ def recipe_identify(case: Case, trajs, seed: int, options: dict | None = None, p
     if python:
         info["python_warnings"] = python
     if sample_identified is None:
-        info["bands"] = "skipped: phs_torch.bands.sample_identified is not in this checkout"
+        info["bands"] = "skipped: no sample paths for this recipe" if not bands else "skipped: phs_torch.bands.sample_identified is not in this checkout"
 
     def H(x: Tensor) -> Tensor:
         with torch.no_grad():
@@ -230,6 +233,8 @@ RECIPES: dict[str, Callable[[Case, list, int], Fitted]] = {
     "identify-point": lambda c, tr, s: recipe_identify(c, tr, s, posterior=None),
     "identify-scale": lambda c, tr, s: recipe_identify(c, tr, s, {"noise_scale": "learned"}),
     "identify-m72": lambda c, tr, s: recipe_identify(c, tr, s, {"time_kernel": "matern72"}),
+    # a Matern-5/2 prior on H: fit and posterior mean only (the library draws no Matern sample paths)
+    "identify-hm52": lambda c, tr, s: recipe_identify(c, tr, s, {"hamiltonian_kernel": "matern52"}, bands=False),
     "identify-hypermix": recipe_identify_hypermix,
     # explicit polynomial basis functions of H (vague weights; learned weight variances per degree)
     "identify-basis2": lambda c, tr, s: recipe_identify(c, tr, s, {"basis_degree": 2}),

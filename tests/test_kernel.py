@@ -200,7 +200,7 @@ def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="2 columns"):
         kernel(torch.randn(4, 3, dtype=DT)).to_dense()
     with pytest.raises(ValueError, match="MaternKernel"):
-        PHSKernel(magnet_structure(), ScaleKernel(MaternKernel(nu=2.5)))
+        PHSKernel(magnet_structure(), ScaleKernel(MaternKernel(nu=1.5)))
     with pytest.raises(ValueError, match="active_dims"):
         PHSKernel(magnet_structure(), active_dims=[0, 1])
     with pytest.raises(ValueError, match="use_closed_form"):

@@ -10,10 +10,10 @@ from torch import nn
 from torch.func import functional_call
 
 from phs_torch.kernels import PHSKernel
-from phs_torch.kernels.se import to_point_major
+from phs_torch.kernels.closed_form import to_point_major
 from phs_torch.kernels.state_dependent import (
-    se_state_dependent_blocks,
-    se_state_dependent_matrix,
+    state_dependent_blocks,
+    state_dependent_matrix,
 )
 from phs_torch.structure import DiagonalDissipation, PHSStructure, SkewSymmetricMatrix
 
@@ -91,12 +91,12 @@ def test_matrix_function_matches_blocks_directly():
     n = 3
     new, _, _ = kernels(n)
     x1, x2 = states(n, 6, seed=3), states(n, 4, seed=4)
-    scale, inv_lam = new.se_hyperparameters()
+    kind, scale, inv_lam = new.radial_hyperparameters()
     A1, A2 = new.interconnection(x1), new.interconnection(x2)
     D2 = (x1.unsqueeze(-2) - x2.unsqueeze(-3)).pow(2).reshape(-1, n)
     for L, R in ((A1, A2), (None, A2), (A1, None), (None, None)):
-        K = se_state_dependent_matrix(x1, x2, D2, scale, inv_lam, L, R)
-        expected = to_point_major(se_state_dependent_blocks(x1, x2, False, scale, inv_lam, L, R))
+        K = state_dependent_matrix(x1, x2, D2, kind, scale, inv_lam, L, R)
+        expected = to_point_major(state_dependent_blocks(x1, x2, False, kind, scale, inv_lam, L, R))
         torch.testing.assert_close(K, expected, **TOL)
 
 
@@ -159,7 +159,7 @@ def test_constant_structure_path_is_unchanged():
     kernel = PHSKernel(structure)
     x = states(2, 5, seed=12)
     A = structure.interconnection().detach().expand(5, 2, 2)
-    scale, inv_lam = kernel.se_hyperparameters()
+    kind, scale, inv_lam = kernel.radial_hyperparameters()
     D2 = (x.unsqueeze(-2) - x.unsqueeze(-3)).pow(2).reshape(-1, 2)
     with torch.no_grad():
-        torch.testing.assert_close(kernel(x).to_dense(), se_state_dependent_matrix(x, x, D2, scale, inv_lam, A, A), **TOL)
+        torch.testing.assert_close(kernel(x).to_dense(), state_dependent_matrix(x, x, D2, kind, scale, inv_lam, A, A), **TOL)

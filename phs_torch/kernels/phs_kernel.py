@@ -14,8 +14,8 @@ with :math:`r = \Lambda^{-1}(x - x')`, the mixed Hessian is :math:`k\,(\Lambda^{
 
 (the closed-form fast path: Kronecker products for constant A, :mod:`.state_dependent`'s GEMM
 form for a state-dependent A(x), so that its cost stays within a small factor of the constant one).
-Any other differentiable base kernel gets its mixed Hessian by
-autograd. Cross-covariances with H itself (for predicting H and :math:`\nabla H`):
+The Matern-5/2 base kernel has the same form with two radial coefficients
+(:mod:`.closed_form`). Any other differentiable base kernel gets its mixed Hessian by autograd. Cross-covariances with H itself (for predicting H and :math:`\nabla H`):
 
 .. math::
     \mathrm{cov}(H(x), f(x')) = \frac{\partial k}{\partial x'}^\top A(x')^\top = k\, r^\top A(x')^\top, \qquad
@@ -32,8 +32,8 @@ from torch import Tensor
 
 from ..structure import PHSStructure
 from .autograd import autograd_terms
-from .se import se_constant_blocks, se_hyperparameters, se_terms, to_point_major
-from .state_dependent import se_state_dependent_blocks, se_state_dependent_matrix
+from .closed_form import RadialKind, constant_blocks, radial_hyperparameters, radial_terms, to_point_major
+from .state_dependent import state_dependent_blocks, state_dependent_matrix
 
 __all__ = ["PHSKernel"]
 
@@ -49,9 +49,10 @@ class PHSKernel(Kernel):
     Args:
         structure: the :class:`~phs_torch.structure.PHSStructure` (its learnable J/R entries are
             hyperparameters of this kernel).
-        base_kernel: kernel of H. Default ``ScaleKernel(RBFKernel(ard_num_dims=n))`` (closed form);
+        base_kernel: kernel of H. Default ``ScaleKernel(RBFKernel(ard_num_dims=n))``; it and
+            ``MaternKernel(nu=2.5)`` (optionally in a ``ScaleKernel``) have a closed form,
             any other twice-differentiable gpytorch kernel uses the autograd Hessian.
-        use_closed_form: force (True) or forbid (False) the SE closed form; default: when available.
+        use_closed_form: force (True) or forbid (False) the closed form; default: when available.
 
     Shapes:
         ``x1 (..., N1, n)``, ``x2 (..., N2, n)`` -> ``(..., N1 n, N2 n)``; ``diag=True`` ->
@@ -64,7 +65,7 @@ class PHSKernel(Kernel):
     """
 
     has_lengthscale = False
-    #: state-dependent A with the SE base kernel: the GEMM form (True) or the per-pair ``(N1, N2, n, n)``
+    #: state-dependent A with a closed-form base kernel: the GEMM form (True) or the per-pair ``(N1, N2, n, n)``
     #: blocks (False; the earlier path, kept as a reference and for benchmarks). Equal to rounding.
     state_dependent_gemm = True
 
@@ -85,17 +86,20 @@ class PHSKernel(Kernel):
             base_kernel.to(dtype=torch.float64)
         if not isinstance(base_kernel, Kernel):
             raise TypeError(f"`base_kernel` must be a gpytorch Kernel; got {type(base_kernel).__name__}")
-        if any(isinstance(m, MaternKernel) for m in base_kernel.modules()):
-            raise ValueError(
-                "`base_kernel` contains a MaternKernel: its distance sqrt(|x - x'|^2) has no autograd Hessian at "
-                "coincident points; use an RBF (default), RQ or another smooth kernel"
-            )
         super().__init__(batch_shape=base_kernel.batch_shape, **kwargs)
         self.base_kernel = base_kernel
         self.structure = structure
-        closed = self.se_hyperparameters() is not None
+        closed = self.radial_hyperparameters() is not None
+        materns = [m for m in base_kernel.modules() if isinstance(m, MaternKernel)]
+        if materns and (not closed or use_closed_form is False):
+            raise ValueError(
+                f"`base_kernel` contains a MaternKernel (nu = {materns[0].nu}): grad H exists for nu > 2, and "
+                "its distance sqrt(|x - x'|^2) has no autograd Hessian at coincident points; use "
+                "[ScaleKernel(]MaternKernel(nu=2.5)[)] (closed form), an RBF (default), RQ or another smooth kernel"
+            )
         if use_closed_form and not closed:
-            raise ValueError("`use_closed_form=True` needs base_kernel = RBFKernel or ScaleKernel(RBFKernel)")
+            raise ValueError("`use_closed_form=True` needs base_kernel = RBFKernel or MaternKernel(nu=2.5), "
+                             "optionally in a ScaleKernel")
         self.use_closed_form = closed if use_closed_form is None else bool(use_closed_form)
 
     @property
@@ -116,9 +120,10 @@ class PHSKernel(Kernel):
         return self.n
 
     # ---------------------------------------------------------------- base kernel derivatives
-    def se_hyperparameters(self) -> tuple[Tensor, Tensor] | None:
-        """(outputscale (*batch), inverse squared lengthscales (*batch, n)) of an SE base kernel, else None."""
-        return se_hyperparameters(self.base_kernel, self.n)
+    def radial_hyperparameters(self) -> tuple[RadialKind, Tensor, Tensor] | None:
+        """(kind, outputscale (*batch), inverse squared lengthscales (*batch, n)) of a base kernel with a
+        closed form (SE, Matern-5/2; :mod:`.closed_form`), else None."""
+        return radial_hyperparameters(self.base_kernel, self.n)
 
     def _check_inputs(self, x1: Tensor, x2: Tensor) -> None:
         if x1.shape[-1] != self.n or x2.shape[-1] != self.n:
@@ -155,11 +160,11 @@ class PHSKernel(Kernel):
             self._geometry_cache = (key, out)
         return out
 
-    def se_constant_blocks(self, x1: Tensor, x2: Tensor, diag: bool, A1: Tensor | None, A2: Tensor | None) -> Blocks:
-        r"""SE blocks :math:`A_1 \partial^2 k A_2^\top` for constant ``A1``, ``A2`` ``(*batch, n, n)`` (None: I)."""
-        scale, inv_lam = self.se_hyperparameters()  # type: ignore[misc]
+    def constant_blocks(self, x1: Tensor, x2: Tensor, diag: bool, A1: Tensor | None, A2: Tensor | None) -> Blocks:
+        r"""Closed-form blocks :math:`A_1 \partial^2 k A_2^\top` for constant ``A1``, ``A2`` ``(*batch, n, n)`` (None: I)."""
+        kind, scale, inv_lam = self.radial_hyperparameters()  # type: ignore[misc]
         D2, DD, pair_shape = self._geometry(x1, x2, diag)
-        return se_constant_blocks(D2, DD, pair_shape, scale, inv_lam, A1, A2)
+        return constant_blocks(D2, DD, pair_shape, kind, scale, inv_lam, A1, A2)
 
     def _interconnections(self, x1: Tensor, x2: Tensor, left: bool, right: bool) -> tuple[Tensor | None, Tensor | None]:
         """A(x1) if ``left`` and A(x2) if ``right`` (else None: the identity); A(x) once when x2 is x1."""
@@ -174,9 +179,9 @@ class PHSKernel(Kernel):
         A1, A2 = self._interconnections(x1, x2, left, right)
         const = self.structure.is_constant
         if self.use_closed_form and const:
-            return self.se_constant_blocks(x1, x2, diag, A1, A2)
+            return self.constant_blocks(x1, x2, diag, A1, A2)
         if self.use_closed_form:
-            return se_state_dependent_blocks(x1, x2, diag, *self.se_hyperparameters(), A1, A2)  # type: ignore[misc]
+            return state_dependent_blocks(x1, x2, diag, *self.radial_hyperparameters(), A1, A2)  # type: ignore[misc]
         _, _, hess = autograd_terms(self.base_kernel, x1, x2, diag, hessian=True)
         assert hess is not None
         if A1 is not None:  # per-point A against the pair axes
@@ -187,14 +192,14 @@ class PHSKernel(Kernel):
 
     def _matrix(self, x1: Tensor, x2: Tensor, left: bool, right: bool) -> Tensor:
         """Point-major ``(..., N1 n, N2 n)`` form of :meth:`_blocks`: for a state-dependent A with the SE
-        base kernel as GEMMs (:func:`~phs_torch.kernels.state_dependent.se_state_dependent_matrix`)."""
+        closed-form base kernel as GEMMs (:func:`~phs_torch.kernels.state_dependent.state_dependent_matrix`)."""
         if not (self.use_closed_form and self.state_dependent_gemm and not self.structure.is_constant and (left or right)):
             return to_point_major(self._blocks(x1, x2, False, left, right))
         self._check_inputs(x1, x2)
         A1, A2 = self._interconnections(x1, x2, left, right)
-        scale, inv_lam = self.se_hyperparameters()  # type: ignore[misc]
+        kind, scale, inv_lam = self.radial_hyperparameters()  # type: ignore[misc]
         D2 = self._geometry(x1, x2, False)[0]
-        return se_state_dependent_matrix(x1, x2, D2, scale, inv_lam, A1, A2)
+        return state_dependent_matrix(x1, x2, D2, kind, scale, inv_lam, A1, A2)
 
     def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params: Any) -> Tensor:
         if params.get("last_dim_is_batch", False):
@@ -218,8 +223,8 @@ class PHSKernel(Kernel):
         """
         self._check_inputs(x1, x2)
         if self.use_closed_form:
-            k, r = se_terms(x1, x2, False, *self.se_hyperparameters())  # type: ignore[misc]
-            dk = k.unsqueeze(-1) * r  # d k / d x2 = k Lambda^{-1} (x1 - x2)
+            _, c1, _, r = radial_terms(x1, x2, False, *self.radial_hyperparameters())  # type: ignore[misc]
+            dk = c1.unsqueeze(-1) * r  # d k / d x2 = c1 Lambda^{-1} (x1 - x2)
         else:
             _, dk, _ = autograd_terms(self.base_kernel, x1, x2, diag=False, hessian=False)
             assert dk is not None

@@ -1,9 +1,11 @@
-r"""Closed-form SE GP-PHS covariance for a state-dependent interconnection :math:`A(x) = J(x) - R(x)`.
+r"""Closed-form GP-PHS covariance for a state-dependent interconnection :math:`A(x) = J(x) - R(x)`.
 
-For the SE base kernel, with :math:`r_{ab} = \Lambda^{-1}(x_a - x_b)`, the block of points a, b is
+For a radial base kernel (:mod:`.closed_form`: SE, Matern-5/2), with
+:math:`r_{ab} = \Lambda^{-1}(x_a - x_b)` and the coefficients :math:`c_1, c_2` of its mixed Hessian
+(both equal to k for the SE), the block of points a, b is
 
 .. math::
-    K_{ab} = k_{ab}\,\big(A_a \Lambda^{-1} A_b^\top - (A_a r_{ab})(A_b r_{ab})^\top\big),
+    K_{ab} = c_{1,ab}\, A_a \Lambda^{-1} A_b^\top - c_{2,ab}\, (A_a r_{ab})(A_b r_{ab})^\top,
     \qquad A_a = A(x_a),\ A_b = A(x'_b).
 
 Writing :math:`V = A \Lambda^{-1}` (columns of A scaled) and :math:`u_a = V_a x_a`, :math:`w_b = V_b x'_b`,
@@ -13,20 +15,20 @@ both vectors of the rank-one term are affine in the *other* point:
     A_a r_{ab} = u_a - V_a x'_b, \qquad A_b r_{ab} = V_b x_a - w_b .
 
 So the whole point-major matrix (row ``a n + i``, column ``b n + j``) is a few GEMMs and one
-broadcast elementwise expression (:func:`se_state_dependent_matrix`), with no per-pair
+broadcast elementwise expression (:func:`state_dependent_matrix`), with no per-pair
 ``(n, n)`` matmuls, whose backward pass is again GEMMs and reductions:
 
 * :math:`P = \mathrm{flat}(V_1)\,\mathrm{flat}(A_2)^\top`: ``(N1 n, n) @ (n, N2 n)``, :math:`P_{ai,bj} = (A_a\Lambda^{-1}A_b^\top)_{ij}`;
 * :math:`E_1 = u_1 1^\top - \mathrm{flat}(V_1)\, X_2^\top`: ``(N1 n, N2)``, :math:`E_1[ai, b] = (A_a r_{ab})_i`;
 * :math:`E_2 = X_1\, \mathrm{flat}(V_2)^\top - 1 w^\top`: ``(N1, N2 n)``, :math:`E_2[a, bj] = (A_b r_{ab})_j`;
-* :math:`K[ai, bj] = k_{ab}\,(P[ai, bj] - E_1[ai, b]\,E_2[a, bj])`.
+* :math:`K[ai, bj] = c_{1,ab} P[ai, bj] - c_{2,ab} E_1[ai, b]\,E_2[a, bj]`.
 
-:math:`k_{ab}` itself comes from the exact squared differences (not :math:`|x|^2 + |x'|^2 - 2 x^\top x'`),
+:math:`c_{1,ab}, c_{2,ab}` come from the exact squared differences (not :math:`|x|^2 + |x'|^2 - 2 x^\top x'`),
 so nearby points lose no accuracy there. The affine form of :math:`E_1, E_2` cancels terms of size
 :math:`|V||x|`: the absolute error is a few ulps of :math:`|A \Lambda^{-1}|\,|x|` (states of
 moderate scale, as the models standardise them).
 
-:func:`se_state_dependent_blocks` is the earlier per-pair form, ``(N1, N2, n, n)`` blocks by
+:func:`state_dependent_blocks` is the earlier per-pair form, ``(N1, N2, n, n)`` blocks by
 broadcast products; it stays for the ``diag`` mode (N pairs, where it is cheap) and as a reference.
 """
 
@@ -35,9 +37,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .se import se_terms
+from .closed_form import RadialKind, radial_coefficients, radial_terms
 
-__all__ = ["se_state_dependent_blocks", "se_state_dependent_matrix"]
+__all__ = ["state_dependent_blocks", "state_dependent_matrix"]
 
 
 def _identity(x: Tensor, n: int) -> Tensor:
@@ -45,13 +47,14 @@ def _identity(x: Tensor, n: int) -> Tensor:
     return eye.expand(*x.shape[:-1], n, n)
 
 
-def se_state_dependent_matrix(x1: Tensor, x2: Tensor, D2: Tensor, scale: Tensor, inv_lam: Tensor,
-                              A1: Tensor | None, A2: Tensor | None) -> Tensor:
-    r"""Point-major SE GP-PHS covariance :math:`A(x_1)\,\partial^2 k\,A(x_2)^\top` as GEMMs.
+def state_dependent_matrix(x1: Tensor, x2: Tensor, D2: Tensor, kind: RadialKind, scale: Tensor, inv_lam: Tensor,
+                           A1: Tensor | None, A2: Tensor | None) -> Tensor:
+    r"""Point-major GP-PHS covariance :math:`A(x_1)\,\partial^2 k\,A(x_2)^\top` as GEMMs.
 
     Args:
         x1, x2: states ``(..., N1, n)``, ``(..., N2, n)``.
         D2: squared differences ``(..., N1 N2, n)`` of all pairs (pair ``a N2 + b``).
+        kind: the radial base kernel (:data:`~phs_torch.kernels.closed_form.RadialKind`).
         scale: outputscale :math:`s_f^2` ``(*batch)``; inv_lam: :math:`\Lambda^{-1}` diagonal ``(*batch, n)``.
         A1, A2: per-point interconnections ``(..., N1, n, n)``, ``(..., N2, n, n)``, or None for the
             identity (e.g. cov(grad H, f)).
@@ -74,16 +77,17 @@ def se_state_dependent_matrix(x1: Tensor, x2: Tensor, D2: Tensor, scale: Tensor,
     P = V1f @ A2f.transpose(-1, -2)  # (..., N1 n, N2 n)
     E1 = u1 - V1f @ x2.transpose(-1, -2)  # (..., N1 n, N2)
     E2 = x1 @ V2f.transpose(-1, -2) - w2  # (..., N1, N2 n)
-    k = scale.unsqueeze(-1) * torch.exp(-0.5 * (D2 @ inv_lam.unsqueeze(-1)).squeeze(-1))  # (..., N1 N2)
-    k = k.reshape(*k.shape[:-1], N1, 1, N2, 1)
-    Q = P.unflatten(-1, (N2, n)).unflatten(-3, (N1, n)) - E1.unflatten(-2, (N1, n)).unsqueeze(-1) * E2.unflatten(-1, (N2, n)).unsqueeze(-3)
-    K = k * Q  # (..., N1, n, N2, n)
+    _, c1, c2 = radial_coefficients(kind, (D2 @ inv_lam.unsqueeze(-1)).squeeze(-1), scale.unsqueeze(-1))  # (..., N1 N2)
+    c1, c2 = (c.reshape(*c.shape[:-1], N1, 1, N2, 1) for c in (c1, c2))
+    P4 = P.unflatten(-1, (N2, n)).unflatten(-3, (N1, n))
+    EE = E1.unflatten(-2, (N1, n)).unsqueeze(-1) * E2.unflatten(-1, (N2, n)).unsqueeze(-3)
+    K = c1 * (P4 - EE) if kind == "se" else c1 * P4 - c2 * EE  # (..., N1, n, N2, n)
     return K.reshape(*K.shape[:-4], N1 * n, N2 * n)
 
 
-def se_state_dependent_blocks(x1: Tensor, x2: Tensor, diag: bool, scale: Tensor, inv_lam: Tensor,
-                              A1: Tensor | None, A2: Tensor | None) -> Tensor:
-    r"""Per-pair SE blocks :math:`k\,(A_1\Lambda^{-1}A_2^\top - (A_1 r)(A_2 r)^\top)`.
+def state_dependent_blocks(x1: Tensor, x2: Tensor, diag: bool, kind: RadialKind, scale: Tensor, inv_lam: Tensor,
+                           A1: Tensor | None, A2: Tensor | None) -> Tensor:
+    r"""Per-pair blocks :math:`c_1 A_1\Lambda^{-1}A_2^\top - c_2 (A_1 r)(A_2 r)^\top`.
 
     Args:
         A1, A2: ``(..., N1, n, n)``, ``(..., N2, n, n)`` (``(..., N, n, n)`` with ``diag``), or None (identity).
@@ -98,7 +102,7 @@ def se_state_dependent_blocks(x1: Tensor, x2: Tensor, diag: bool, scale: Tensor,
     def apply(A: Tensor | None, v: Tensor) -> Tensor:  # A v for v (..., n), without tiny batched matmuls
         return v if A is None else (A * v.unsqueeze(-2)).sum(-1)
 
-    k, r = se_terms(x1, x2, diag, scale, inv_lam)
+    _, c1, c2, r = radial_terms(x1, x2, diag, kind, scale, inv_lam)
     A1r, A2r = apply(A1, r), apply(A2, r)
     lam = torch.diag_embed(inv_lam)  # (*batch, n, n)
     P = lam.unsqueeze(-3) if diag else lam.unsqueeze(-3).unsqueeze(-3)
@@ -106,4 +110,4 @@ def se_state_dependent_blocks(x1: Tensor, x2: Tensor, diag: bool, scale: Tensor,
         P = A1 @ P
     if A2 is not None:
         P = P @ A2.transpose(-1, -2)
-    return k[..., None, None] * (P - A1r.unsqueeze(-1) * A2r.unsqueeze(-2))
+    return c1[..., None, None] * P - c2[..., None, None] * (A1r.unsqueeze(-1) * A2r.unsqueeze(-2))

@@ -91,13 +91,17 @@ def _se_hyperparameters(model: ExactPHSModel | VariationalPHSModel) -> tuple[Ten
     kernel = model.covar_module
     if len(kernel.batch_shape):
         raise ValueError(f"sampling needs a non-batched kernel; got batch_shape {tuple(kernel.batch_shape)}")
-    se = kernel.se_hyperparameters()
-    if se is None:
+    radial = kernel.radial_hyperparameters()
+    if radial is None or radial[0] != "se":
+        # a Matern's Student-t random features were measured to under-represent the posterior variance of H
+        # near the data 2-5x at 2048 features (still 0.6-1.3x at 131072), so they are not offered
         raise ValueError(
             "random-Fourier-feature sample paths need an SE base kernel (RBFKernel or ScaleKernel(RBFKernel)); got "
             f"{type(kernel.base_kernel).__name__}"
+            + (": random features of a Matern spectrum (Student-t) under-represent the posterior variance near the "
+               "data, so its samples would be over-confident" if radial is not None else "")
         )
-    scale, inv_lam = se
+    _, scale, inv_lam = radial
     return scale.detach().reshape(()), inv_lam.detach().reshape(-1)
 
 
@@ -202,7 +206,7 @@ def _draw_exact(model: ExactPHSModel, S: int, F: int, frequencies: str, gen: tor
             vs = []
             for s in range(S):
                 A = A_train[s, 0]
-                K = to_point_major(kernel.se_constant_blocks(X, X, False, A, A)) + noise
+                K = to_point_major(kernel.constant_blocks(X, X, False, A, A)) + noise
                 vs.append(torch.cholesky_solve(resid[s].unsqueeze(-1), psd_safe_cholesky(K)).squeeze(-1))
             v = torch.stack(vs).reshape(S, N, n)
         weights = (A_train.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1) * inv_lam  # Lambda^{-1} A^T v: (S, N, n)

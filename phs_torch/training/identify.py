@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import torch
+from gpytorch.kernels import Kernel, MaternKernel, ScaleKernel
 from torch import Tensor
 
 from ..derivatives import (
@@ -38,6 +39,7 @@ from ..derivatives import (
     se_joint,
 )
 from ..dynamics import InputSignal
+from ..kernels import RadialKind
 from ..models import ExactPHSModel, PolynomialBasis
 from ..noise import DenseNoiseGaussianLikelihood, errors_in_variables_covariance
 from ..structure import (
@@ -119,7 +121,8 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
              max_iter: int = 200, tolerance: float = 1e-9, warn_rel_std: float = 0.25, disagreement: float = 3.0,
              time_kernel: TimeKernel = "matern52", noise: NoiseModel = "errors_in_variables", start: Literal["prefit", "given"] = "prefit",
              iterate: bool = True, basis_degree: int | None = None, basis_variance: float = 1e4,
-             learn_basis_variance: bool = False, noise_scale: Literal["fixed", "learned"] = "fixed") -> Identification:
+             learn_basis_variance: bool = False, noise_scale: Literal["fixed", "learned"] = "fixed",
+             hamiltonian_kernel: RadialKind = "se") -> Identification:
     """Identify H and the learnable entries of ``structure`` from trajectories (see the module doc).
 
     Args:
@@ -147,6 +150,9 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         start: ``"prefit"`` (the polynomial-H pre-fit sets the learnable entries) or ``"given"`` (the
             structure's own values; the pre-fit still runs for its warnings and Jacobian).
         iterate: take the noise's Jacobian from the first GP fit (True) or from the pre-fit (False).
+        hamiltonian_kernel: the GP prior's kernel of H: ``"se"`` (default) or ``"matern52"`` (a rougher prior,
+            closed form, :mod:`~phs_torch.kernels.closed_form`: entries, H and rollouts; no sample paths, and on the
+            generalisation suite its posterior mean extrapolates worse, README).
         basis_degree: None (default): H is the GP alone. An integer d: H is a polynomial of degree d with
             Gaussian weights plus the GP (:mod:`~phs_torch.training.basis`, Rasmussen & Williams 2006,
             Sec. 2.7); both fits maximise its marginal likelihood and the samples draw the weights from
@@ -164,6 +170,8 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         raise ValueError(f"`time_kernel` must be 'matern52', 'matern72' or 'se'; got {time_kernel!r}")
     if noise not in ("errors_in_variables", "derivatives", "diagonal"):
         raise ValueError(f"`noise` must be 'errors_in_variables', 'derivatives' or 'diagonal'; got {noise!r}")
+    if hamiltonian_kernel not in ("se", "matern52"):
+        raise ValueError(f"`hamiltonian_kernel` must be 'se' or 'matern52'; got {hamiltonian_kernel!r}")
     if noise_scale not in ("fixed", "learned"):
         raise ValueError(f"`noise_scale` must be 'fixed' or 'learned'; got {noise_scale!r}")
     if start not in ("prefit", "given"):
@@ -209,7 +217,8 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
                 idx = (rows[:, None] * n + torch.arange(n, device=rows.device)).reshape(-1)
                 Sigma = Sigma[idx][:, idx]
             model = ExactPHSModel(X[sel], DX[sel], StandardisedStructure(structure, st), None if U is None else U[sel],
-                                  likelihood=DenseNoiseGaussianLikelihood(Sigma, learn_scale=noise_scale == "learned"))
+                                  likelihood=DenseNoiseGaussianLikelihood(Sigma, learn_scale=noise_scale == "learned"),
+                                  base_kernel=_base_kernel(hamiltonian_kernel, X.shape[1], X))
             with torch.no_grad():
                 model.likelihood.noise = 1e-2 * Sigma.diagonal().mean()
             return model
@@ -246,6 +255,13 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
     for message in dict.fromkeys(messages):
         warnings.warn(message, UserWarning, stacklevel=2)
     return Identification(model, structure, st, estimate, list(dict.fromkeys(messages)), time.perf_counter() - began, info)
+
+
+def _base_kernel(kind: RadialKind, n: int, like: Tensor) -> Kernel | None:
+    """The base kernel of H for ``kind`` (None: the model's default SE)."""
+    if kind == "se":
+        return None
+    return ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=n)).to(dtype=like.dtype, device=like.device)
 
 
 def _stacked_inputs(t: Any, u: Any, m: int) -> Tensor | None:
