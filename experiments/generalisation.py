@@ -387,7 +387,11 @@ def evaluate(case: Case, fitted: Fitted, samples: int, seed: int, cache: dict) -
                 traj_err.append(float("inf"))
             if fitted.sample is not None and samples > 0:
                 try:
-                    paths = fitted.sample(test.x0, t, test.u, samples, 10_000 + seed)
+                    with warnings.catch_warnings(record=True) as caught:
+                        warnings.simplefilter("always")
+                        paths = fitted.sample(test.x0, t, test.u, samples, 10_000 + seed)
+                    flagged = any("energies above the training data" in str(w.message) for w in caught)
+                    out.setdefault(f"energy_warnings_{where}", []).append(flagged)
                     lo, hi = quantile_bands(paths)
                     inside = (truth >= lo) & (truth <= hi)  # (L, T, n)
                     for i, lv in enumerate(LEVELS):
@@ -472,6 +476,9 @@ def summarise(results: dict, recipes: list[str]) -> None:
                     line += " cov " + "/".join(f"{100 * c:4.0f}" for c in cov) + f" (min {100 * mn:3.0f})"
                     line += f" w95 {_mean([r[f'width95_{where}'] for r in runs]):6.3f}"
                 line += f"  fit {_mean([r['seconds'] for r in runs]):5.1f}s"
+                flags = [f for r in runs for f in r.get(f"energy_warnings_{where}", [])]
+                if flags:  # sample_identified's warning that the band reaches energies above the training data's
+                    line += f"  energy warning {sum(flags)}/{len(flags)} tests"
                 print(line)
     print("\n=== overall per recipe (mean over systems of the seed means): cov inside / outside at 95 %, "
           "systems with mean 95 % cov in [90, 98] and no seed < 80 %")

@@ -219,6 +219,30 @@ def test_identify_learns_the_damping_and_h(identified):
     assert samples.shape == (101, 32, 2) and float(((xtrue >= lo) & (xtrue <= hi)).double().mean()) > 0.8
 
 
+def test_bands_above_the_training_energies_are_flagged(identified):
+    """relative_energy against the true H on the smoothed training states; sample_identified warns exactly when
+    the band's median rises above the training data's energies."""
+    _, _, _, _, ident = identified
+
+    def true_h(x):
+        return x[..., 1] ** 2 / 2 + 2 * (1 - torch.cos(x[..., 0]))
+
+    Ht = true_h(ident.estimate.x_smooth)
+    x = torch.tensor([[2.8, 0.0], [0.5, 0.5], [0.0, 0.0]], dtype=D64)
+    expected = (true_h(x) - Ht.min()) / (Ht.max() - Ht.min())
+    got = ident.relative_energy(x)
+    assert torch.allclose(got[1:], expected[1:], atol=0.01)  # inside: H is learned
+    assert float(got[0]) == pytest.approx(float(expected[0]), rel=0.05)  # above the data: H is extrapolated
+    assert float(ident.relative_energy(x[:1])) > 1.2  # above any training state
+    tt = torch.linspace(0, 2, 21, dtype=D64)
+    with pytest.warns(UserWarning, match="energies above the training data's"):
+        sample_identified(ident, x[0], tt, num_samples=8, seed=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sample_identified(ident, torch.tensor([1.0, 0.0], dtype=D64), tt, num_samples=8, seed=0)
+        sample_identified(ident, x[0], tt, num_samples=8, seed=0, warn_energy=None)
+
+
 def test_identification_computes_its_laplace_approximation_once(identified, monkeypatch):
     """The bands and the standard errors share one Hessian, and the shared covariance gives the same standard
     errors as a fresh, independent computation."""
@@ -229,7 +253,7 @@ def test_identification_computes_its_laplace_approximation_once(identified, monk
     _, _, _, s, ident = identified
     fresh = type(ident)(ident.model, ident.structure, ident.standardisation, ident.estimate)
     calls = []
-    monkeypatch.setattr(sys.modules["phs_torch.training.identify"], "laplace_structure",
+    monkeypatch.setattr(sys.modules["phs_torch.training.identification"], "laplace_structure",
                         lambda m: calls.append(1) or laplace_structure(m))
     x0, tt = torch.tensor([1.0, 0.0], dtype=D64), torch.linspace(0, 2, 11, dtype=D64)
     first = sample_identified(fresh, x0, tt, num_samples=4, seed=0)

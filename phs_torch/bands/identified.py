@@ -3,11 +3,14 @@
 The posterior Hamiltonians of the standardised model are drawn (with J/R from their Laplace
 approximation for a constant structure: their uncertainty matters for the bands on systems with few
 excited directions), rolled out in standardised time and converted back; the per-state affine map
-keeps every quantile of the band.
+keeps every quantile of the band. Where the band's median reaches energies above those of the training
+data (:meth:`~phs_torch.training.Identification.relative_energy`), H is extrapolated by the GP prior and
+the band's coverage is not calibrated: a warning says so.
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import torch
@@ -23,13 +26,18 @@ __all__ = ["sample_identified"]
 
 def sample_identified(ident: Identification, x0: Any, t: Any, u: InputSignal = None, *, num_samples: int = 64,
                       seed: int | None = 0, num_features: int = 2048, structure_posterior: str | None = "auto",
-                      rtol: float = 1e-5, atol: float = 1e-7) -> Tensor:
+                      rtol: float = 1e-5, atol: float = 1e-7, warn_energy: float | None = 1.1) -> Tensor:
     """``num_samples`` posterior trajectories ``(T, S, [B,] n)`` from ``x0 ((B,) n)`` at times ``t (T,)`` under
     ``u`` (a signal of the data's time), in the data's units.
 
     ``structure_posterior``: ``"auto"`` (default) samples J/R from their Laplace approximation when the
     structure is constant (falling back to the point estimate where its Hessian is not positive
-    definite), None always uses the point estimate, ``"laplace"`` insists."""
+    definite), None always uses the point estimate, ``"laplace"`` insists.
+
+    ``warn_energy``: warn when the per-time median of the samples reaches a relative energy above this
+    (1 = the highest energy of the training states; None: never). On the generalisation suite the tests
+    inside the training region stay at or below 1.01, and those outside it, whose 95 % bands covered
+    50-99 %, reach 1.3-3.6 on seven of the eight systems (README)."""
     model, st = ident.model, ident.standardisation
     auto = structure_posterior == "auto"
     if auto:
@@ -47,5 +55,20 @@ def sample_identified(ident: Identification, x0: Any, t: Any, u: InputSignal = N
     x0 = torch.as_tensor(x0, dtype=torch.float64)
     bands = sample_rollout(paths, st.states(x0), torch.as_tensor(t, dtype=torch.float64) / st.T, ident.model_input(u),
                            energy=None, rtol=rtol, atol=atol)
-    samples = bands.trajectories
-    return st.data_states(samples[:, :, 0] if x0.dim() == 1 else samples)
+    samples = st.data_states(bands.trajectories[:, :, 0] if x0.dim() == 1 else bands.trajectories)  # (T, S, [B,] n)
+    if warn_energy is not None:
+        _warn_above_training_energy(ident, samples, torch.as_tensor(t, dtype=torch.float64), float(warn_energy))
+    return samples
+
+
+def _warn_above_training_energy(ident: Identification, samples: Tensor, t: Tensor, level: float) -> None:
+    median = samples.nanmedian(1).values  # (T, [B,] n)
+    if not bool(torch.isfinite(median).all()):
+        return  # diverging samples: no median to place
+    energy = ident.relative_energy(median)  # (T, [B])
+    peak = float(energy.max())
+    if peak > level:
+        first = int(torch.nonzero((energy > level).reshape(len(t), -1).any(-1))[0])
+        warnings.warn(f"the sampled trajectories reach energies above the training data's (relative energy {peak:.2f}, "
+                      f"1 = the highest training state; first above {level:g} at t = {float(t[first]):.4g}): there H is "
+                      "extrapolated by the GP prior and the band's coverage is not calibrated", UserWarning, stacklevel=3)

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import time
 import warnings
-from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import torch
@@ -38,13 +37,11 @@ from ..derivatives import (
     estimate_derivatives_matern,
     se_joint,
 )
-from ..dynamics import InputSignal
 from ..kernels import RadialKind
 from ..models import ExactPHSModel, PolynomialBasis
 from ..noise import DenseNoiseGaussianLikelihood, errors_in_variables_covariance
 from ..structure import (
     PHSStructure,
-    Standardisation,
     StandardisedStructure,
     entry_labels,
     standardisation_from_data,
@@ -52,60 +49,10 @@ from ..structure import (
 from ..validation import check_int, check_positive
 from .basis import BasisPrior, basis_marginal_loss, condition_on_basis
 from .exact import fit_exact
-from .laplace import StructurePosterior, entry_standard_errors, laplace_structure
+from .identification import Identification
 from .prefit import field_jacobian, prefit_structure, structure_parameters
 
-__all__ = ["Identification", "identify"]
-
-
-@dataclass
-class Identification:
-    """A fitted system: the exact ``model`` in standardised units, the user's ``structure`` (learned entries
-    read as usual), the ``standardisation``, the derivative ``estimate``, ``warnings``, ``seconds`` and
-    ``info`` (stage timings, evaluations, final loss). Predictions are in the data's units."""
-
-    model: ExactPHSModel
-    structure: PHSStructure
-    standardisation: Standardisation
-    estimate: DerivativeEstimate
-    warnings: list[str] = field(default_factory=list)
-    seconds: float = 0.0
-    info: dict[str, Any] = field(default_factory=dict)
-    _posterior: StructurePosterior | None = field(default=None, init=False, repr=False)
-
-    def structure_posterior(self) -> StructurePosterior:
-        """The Laplace approximation of the learned J/R entries (:func:`~phs_torch.training.laplace_structure`,
-        constant structures), computed once for the fitted model and kept (the bands and the standard errors
-        share it). Raises ValueError for a state-dependent structure or a Hessian that is not positive definite."""
-        if self._posterior is None:
-            self._posterior = laplace_structure(self.model)
-        return self._posterior
-
-    def hamiltonian(self, x: Tensor) -> Tensor:
-        """Posterior-mean H at ``x (M, n)`` in the data's units (up to an additive constant): ``(M,)``."""
-        with torch.no_grad():
-            return self.standardisation.c * self.model.predict_hamiltonian(self.standardisation.states(x))
-
-    def entry_standard_errors(self) -> dict[str, tuple[float, float]]:
-        """``{entry: (value, standard error)}`` of the learned J/R/G entries in the data's units, from the Laplace
-        approximation of the marginal likelihood (:func:`~phs_torch.training.entry_standard_errors`)."""
-        posterior = self.structure_posterior() if self.model.structure.is_constant else None
-        return entry_standard_errors(self.model, posterior)
-
-    def model_input(self, u: InputSignal) -> InputSignal:
-        """An input signal of the data's time as the model's (standardised-time) signal."""
-        if u is None or not callable(u):
-            return u
-        T = self.standardisation.T
-        return lambda s: u(torch.as_tensor(s) * T)
-
-    def rollout(self, x0: Tensor, t: Tensor, u: InputSignal = None, **odeint_kwargs: Any) -> Tensor:
-        """Posterior-mean trajectory from ``x0 ((B,) n)`` at times ``t (T,)`` in the data's units: ``(T, [B,] n)``."""
-        st = self.standardisation
-        odeint_kwargs = {"rtol": 1e-6, "atol": 1e-8, **odeint_kwargs}
-        x = self.model.rollout(st.states(torch.as_tensor(x0, dtype=torch.float64)), torch.as_tensor(t) / st.T,
-                               self.model_input(u), **odeint_kwargs)
-        return st.data_states(x)
+__all__ = ["Identification", "identify"]  # (Identification lives in .identification)
 
 
 def _thinned_rows(estimate: DerivativeEstimate, points: int) -> Tensor:

@@ -1,0 +1,84 @@
+"""The result of :func:`~phs_torch.training.identify`: the fitted model in standardised units and its
+predictions in the data's units."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ..derivatives import DerivativeEstimate
+from ..dynamics import InputSignal
+from ..models import ExactPHSModel
+from ..structure import PHSStructure, Standardisation
+from .laplace import StructurePosterior, entry_standard_errors, laplace_structure
+
+__all__ = ["Identification"]
+
+
+@dataclass
+class Identification:
+    """A fitted system: the exact ``model`` in standardised units, the user's ``structure`` (learned entries
+    read as usual), the ``standardisation``, the derivative ``estimate``, ``warnings``, ``seconds`` and
+    ``info`` (stage timings, evaluations, final loss). Predictions are in the data's units."""
+
+    model: ExactPHSModel
+    structure: PHSStructure
+    standardisation: Standardisation
+    estimate: DerivativeEstimate
+    warnings: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+    info: dict[str, Any] = field(default_factory=dict)
+    _posterior: StructurePosterior | None = field(default=None, init=False, repr=False)
+    _energy_range: tuple[float, float] | None = field(default=None, init=False, repr=False)
+
+    def structure_posterior(self) -> StructurePosterior:
+        """The Laplace approximation of the learned J/R entries (:func:`~phs_torch.training.laplace_structure`,
+        constant structures), computed once for the fitted model and kept (the bands and the standard errors
+        share it). Raises ValueError for a state-dependent structure or a Hessian that is not positive definite."""
+        if self._posterior is None:
+            self._posterior = laplace_structure(self.model)
+        return self._posterior
+
+    def hamiltonian(self, x: Tensor) -> Tensor:
+        """Posterior-mean H at ``x (M, n)`` in the data's units (up to an additive constant): ``(M,)``."""
+        with torch.no_grad():
+            return self.standardisation.c * self.model.predict_hamiltonian(self.standardisation.states(x))
+
+    def relative_energy(self, x: Tensor) -> Tensor:
+        r"""Posterior-mean H at ``x (..., n)`` on the scale of the training data's energies: ``(...)``, 0 at the
+        lowest and 1 at the highest energy of the smoothed training states,
+        :math:`(\bar H(x) - \min_b \bar H(x_b)) / (\max_b \bar H(x_b) - \min_b \bar H(x_b))`.
+
+        Above 1 the state lies at an energy no training state reached, where H is extrapolated by the GP prior
+        (the generalisation suite's tests outside the training region reach 1.3-3.6 on seven of eight systems,
+        those inside at most 1.01; README)."""
+        if self._energy_range is None:
+            H = self.hamiltonian(self.estimate.x_smooth)
+            self._energy_range = (float(H.min()), float(H.max()))
+        lo, hi = self._energy_range
+        x = torch.as_tensor(x, dtype=torch.float64)
+        return ((self.hamiltonian(x.reshape(-1, x.shape[-1])) - lo) / max(hi - lo, 1e-300)).reshape(x.shape[:-1])
+
+    def entry_standard_errors(self) -> dict[str, tuple[float, float]]:
+        """``{entry: (value, standard error)}`` of the learned J/R/G entries in the data's units, from the Laplace
+        approximation of the marginal likelihood (:func:`~phs_torch.training.entry_standard_errors`)."""
+        posterior = self.structure_posterior() if self.model.structure.is_constant else None
+        return entry_standard_errors(self.model, posterior)
+
+    def model_input(self, u: InputSignal) -> InputSignal:
+        """An input signal of the data's time as the model's (standardised-time) signal."""
+        if u is None or not callable(u):
+            return u
+        T = self.standardisation.T
+        return lambda s: u(torch.as_tensor(s) * T)
+
+    def rollout(self, x0: Tensor, t: Tensor, u: InputSignal = None, **odeint_kwargs: Any) -> Tensor:
+        """Posterior-mean trajectory from ``x0 ((B,) n)`` at times ``t (T,)`` in the data's units: ``(T, [B,] n)``."""
+        st = self.standardisation
+        odeint_kwargs = {"rtol": 1e-6, "atol": 1e-8, **odeint_kwargs}
+        x = self.model.rollout(st.states(torch.as_tensor(x0, dtype=torch.float64)), torch.as_tensor(t) / st.T,
+                               self.model_input(u), **odeint_kwargs)
+        return st.data_states(x)
