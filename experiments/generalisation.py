@@ -70,7 +70,7 @@ from phs_torch import (
     sample_rollout,
 )
 from phs_torch.bands import quantiles
-from phs_torch.systems.suite import SUITE_CASES, Case, get_suite_case
+from phs_torch.systems.suite import HELDOUT_CASES, SUITE_CASES, Case, get_suite_case
 
 D64 = torch.float64
 LEVELS = (0.5, 0.8, 0.9, 0.95)
@@ -571,7 +571,9 @@ def _line(name: str, seed: int, rec: str, out: dict, total: float) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--systems", nargs="+", default=list(SUITE_CASES), choices=list(SUITE_CASES))
+    parser.add_argument("--systems", nargs="+", default=list(SUITE_CASES), choices=list(SUITE_CASES) + list(HELDOUT_CASES),
+                        help="default: the eight suite cases; the held-out ones by name (or --heldout)")
+    parser.add_argument("--heldout", action="store_true", help="run the held-out cases instead of --systems")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--recipes", nargs="+", default=["previous"], help=f"from {sorted(RECIPES)}")
     parser.add_argument("--samples", type=int, default=64, help="sample paths per band (0: no bands)")
@@ -606,6 +608,8 @@ def main() -> None:
     todo = recipes + (["plain"] if args.plain or "plain" in args.recipes else [])
     results: dict = {}
     fits = 0
+    if args.heldout:
+        args.systems = list(HELDOUT_CASES)
     for name in args.systems:
         case = get_suite_case(name)
         cache = case_cache(case)

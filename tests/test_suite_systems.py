@@ -17,7 +17,7 @@ from phs_torch.systems import (
     get_suite_case,
     simulate,
 )
-from phs_torch.systems.suite import identifiability_variants
+from phs_torch.systems.suite import HELDOUT_CASES, identifiability_variants
 
 D64 = torch.float64
 
@@ -31,13 +31,17 @@ STARTS = {
     "loudspeaker": {"c0": 1.0, "c1": 0.1},
     "lc_tanks": {"R1": 1.0, "R2": 1.0},
     "toda_chain": {"c1": 1.0, "c2": 1.0, "c3": 1.0},
+    "morse_chain": {"c1": 1.0, "c2": 1.0},
+    "double_pendulum": {"b1": 1.0, "b2": 1.0},
+    "lc_ladder": {"Rs": 1.0, "Rl": 1.0},
 }
+ALL_CASES = SUITE_CASES + HELDOUT_CASES
 
 
 @pytest.fixture(scope="module")
 def cases():
     """Every case, with its clean training trajectories simulated once (the slow part, ~20 s)."""
-    out = {name: get_suite_case(name) for name in SUITE_CASES}
+    out = {name: get_suite_case(name) for name in ALL_CASES}
     for case in out.values():
         case.clean_training()
     return out
@@ -54,6 +58,8 @@ def _sample_states(case, count: int = 24) -> torch.Tensor:
 def test_registry_and_known_cases_unchanged():
     assert SUITE_CASES == ("pendulum", "duffing", "rlc", "dc_motor", "rigid_body", "loudspeaker", "lc_tanks", "toda_chain")
     assert set(SUITE) == set(SUITE_CASES)
+    assert HELDOUT_CASES == ("morse_chain", "double_pendulum", "lc_ladder") and not set(HELDOUT_CASES) & set(SUITE_CASES)
+    assert get_suite_case("lc_ladder").n == 5
     assert get_suite_case("rlc") is not get_suite_case("rlc")  # a fresh case each time
     with pytest.raises(ValueError, match="unknown suite case"):
         get_suite_case("magnet")
@@ -61,7 +67,7 @@ def test_registry_and_known_cases_unchanged():
     assert get_case("magnet").name == "magnet"
 
 
-@pytest.mark.parametrize("name", SUITE_CASES)
+@pytest.mark.parametrize("name", ALL_CASES)
 def test_true_structure_is_port_hamiltonian(cases, name):
     case = cases[name]
     x = _sample_states(case)
@@ -75,7 +81,7 @@ def test_true_structure_is_port_hamiltonian(cases, name):
     assert case.n == x.shape[1] and case.test_outside.shape[1] == case.n
 
 
-@pytest.mark.parametrize("name", SUITE_CASES)
+@pytest.mark.parametrize("name", ALL_CASES)
 def test_closed_form_gradient_is_autograd_of_H(cases, name):
     case = cases[name]
     assert case.system._gradient is not None  # a closed form is given (else gradient() is autograd itself)
@@ -85,7 +91,7 @@ def test_closed_form_gradient_is_autograd_of_H(cases, name):
     assert torch.allclose(closed, auto, rtol=1e-12, atol=1e-12)
 
 
-@pytest.mark.parametrize("name", SUITE_CASES)
+@pytest.mark.parametrize("name", ALL_CASES)
 def test_training_trajectory_obeys_energy_balance(cases, name):
     r"""dH/dt along the simulated training trajectory (fourth-order central differences of H on a grid
     20x finer than the sampling, over the first 20 samples) equals -gradH^T R gradH + gradH^T G u."""
@@ -113,7 +119,7 @@ def test_training_trajectory_obeys_energy_balance(cases, name):
     assert (dH_fd - power).abs().max() <= 1e-3 * scale
 
 
-@pytest.mark.parametrize("name", SUITE_CASES)
+@pytest.mark.parametrize("name", ALL_CASES)
 def test_learnable_entries_read_the_learnable_values(cases, name):
     case = cases[name]
     structure = case.make_structure()
@@ -145,7 +151,7 @@ def test_learnable_entries_read_the_learnable_values(cases, name):
         assert truth == pytest.approx(case.true_entries, rel=1e-12)
 
 
-@pytest.mark.parametrize("name", SUITE_CASES)
+@pytest.mark.parametrize("name", ALL_CASES)
 def test_noise_seeds(cases, name):
     case = cases[name]
     a, b, c = case.training_data(0), case.training_data(0), case.training_data(1)
@@ -163,7 +169,7 @@ def test_noise_seeds(cases, name):
     assert noise.mean(0).abs().max() < 0.25 * noise.std(0).min()
 
 
-@pytest.mark.parametrize("name", SUITE_CASES)
+@pytest.mark.parametrize("name", ALL_CASES)
 def test_inside_and_outside_tests(cases, name):
     case = cases[name]
     inside, outside = case.tests("inside"), case.tests("outside")

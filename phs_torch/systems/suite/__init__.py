@@ -20,6 +20,10 @@ lc_tanks           4    2    quadratic         const / const       zeta 0.02   5
 toda_chain         6    1    exp (non-poly)    const / const       light       2 %       ~17-30
 =================  ===  ===  ================  ==================  ==========  ========  =====================
 
+Three held-out cases (:data:`HELDOUT_CASES`: a Morse-spring chain, n = 4; a double pendulum with a
+non-separable H, n = 4; an LC ladder with a hardening capacitor, n = 5; :mod:`.heldout`) were added after
+the defaults were chosen, to check that they carry over.
+
 The cases live in :mod:`.mechanical`, :mod:`.electrical` and :mod:`.chains` (each builder's docstring
 gives the equations, parameters and references); the state-dependent structure modules in
 :mod:`.modules`. :data:`SUITE` maps every name of :data:`SUITE_CASES` to its builder;
@@ -48,10 +52,13 @@ from .base import (
 )
 from .chains import toda_chain
 from .electrical import dc_motor, lc_tanks, loudspeaker, rlc
+from .heldout import HELDOUT, double_pendulum, lc_ladder, morse_chain
 from .mechanical import duffing, pendulum, rigid_body
 from .modules import ScalarDissipation, SkewOfState, StateDamping
 
 __all__ = [
+    "HELDOUT",
+    "HELDOUT_CASES",
     "SUITE",
     "SUITE_CASES",
     "Case",
@@ -62,11 +69,14 @@ __all__ = [
     "TrainingSpec",
     "dc_motor",
     "diagonal_entries",
+    "double_pendulum",
     "duffing",
     "get_suite_case",
     "identifiability_variants",
+    "lc_ladder",
     "lc_tanks",
     "loudspeaker",
+    "morse_chain",
     "multisine",
     "pendulum",
     "rigid_body",
@@ -84,12 +94,16 @@ SUITE: dict[str, Callable[[], Case]] = {
 #: the names of the suite's cases, in table order
 SUITE_CASES: tuple[str, ...] = tuple(SUITE)
 
+#: the held-out cases (:mod:`.heldout`), measured only after the defaults were chosen on the suite
+HELDOUT_CASES: tuple[str, ...] = tuple(HELDOUT)
+
 
 def get_suite_case(name: str) -> Case:
-    """A fresh :class:`Case` by name (one of :data:`SUITE_CASES`)."""
-    if name not in SUITE:
-        raise ValueError(f"unknown suite case {name!r}; choose from {SUITE_CASES}")
-    return SUITE[name]()
+    """A fresh :class:`Case` by name (one of :data:`SUITE_CASES` or :data:`HELDOUT_CASES`)."""
+    builders = {**SUITE, **HELDOUT}
+    if name not in builders:
+        raise ValueError(f"unknown suite case {name!r}; choose from {SUITE_CASES + HELDOUT_CASES}")
+    return builders[name]()
 
 
 def identifiability_variants() -> dict[str, Case]:
