@@ -93,8 +93,9 @@ def _se_hyperparameters(model: ExactPHSModel | VariationalPHSModel) -> tuple[Ten
         raise ValueError(f"sampling needs a non-batched kernel; got batch_shape {tuple(kernel.batch_shape)}")
     radial = kernel.radial_hyperparameters()
     if radial is None or radial[0] != "se":
-        # a Matern's Student-t random features were measured to under-represent the posterior variance of H
-        # near the data 2-5x at 2048 features (still 0.6-1.3x at 131072), so they are not offered
+        # a Matern's Student-t random features were measured to give 0.18-0.98 of the posterior variance of
+        # H's differences near the data at 2048 features, 0.46-1.52 at 32768 (the SE's: 0.82-1.00, 0.91-1.05;
+        # experiments/matern_features.py), so they are not offered
         raise ValueError(
             "random-Fourier-feature sample paths need an SE base kernel (RBFKernel or ScaleKernel(RBFKernel)); got "
             f"{type(kernel.base_kernel).__name__}"
