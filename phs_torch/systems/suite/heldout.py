@@ -14,6 +14,8 @@ References:
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import Tensor
 
@@ -28,6 +30,19 @@ def _canonical_j(k: int) -> Tensor:
     """[[0, I_k], [-I_k, 0]] for states (q, p)."""
     eye, zero = torch.eye(k, dtype=D64), torch.zeros(k, k, dtype=D64)
     return torch.cat([torch.cat([zero, eye], 1), torch.cat([-eye, zero], 1)])
+
+
+def _damped_two_body(damping: list[float]) -> tuple[PHSStructure, Callable[[], PHSStructure]]:
+    """The true structure of a canonical 4-state mechanical system with momentum damping ``damping`` and a
+    force on the first momentum, and the builder of its learnable twin (both dampings unknown, start 1)."""
+    J = _canonical_j(2)
+    G = torch.zeros(4, 1, dtype=D64)
+    G[2, 0] = 1.0
+
+    def make() -> PHSStructure:
+        return PHSStructure(4, J=SkewSymmetricMatrix(4, J), R=DiagonalDissipation(4, [0, 0, 1.0, 1.0], [False, False, True, True]), G=G)
+
+    return PHSStructure(4, J=J, R=torch.diag(as_f64([0, 0] + damping)), G=G), make
 
 
 def morse_chain() -> Case:
@@ -57,13 +72,8 @@ def morse_chain() -> Case:
         s1, s2 = dV(q1), dV(q2 - q1)
         return torch.stack([s1 - s2, s2, x[..., 2], x[..., 3] / m2], -1)
 
-    J = _canonical_j(2)
-    G = torch.zeros(4, 1, dtype=D64)
-    G[2, 0] = 1.0
-    system = KnownPHS(H, PHSStructure(4, J=J, R=torch.diag(as_f64([0, 0] + c)), G=G), dH)
-
-    def make():
-        return PHSStructure(4, J=SkewSymmetricMatrix(4, J), R=DiagonalDissipation(4, [0, 0, 1.0, 1.0], [False, False, True, True]), G=G)
+    true, make = _damped_two_body(c)
+    system = KnownPHS(H, true, dH)
 
     u = multisine([0.1, 0.06], [0.9, 2.1])
     return Case(
@@ -103,13 +113,8 @@ def double_pendulum() -> Case:
         dT_dd = 2 * p1 * p2 * s / den - num * 4 * s * c / den**2
         return torch.stack([dT_dd + 2 * torch.sin(t1), -dT_dd + torch.sin(t2), (2 * p1 - 2 * p2 * c) / den, (4 * p2 - 2 * p1 * c) / den], -1)
 
-    J = _canonical_j(2)
-    G = torch.zeros(4, 1, dtype=D64)
-    G[2, 0] = 1.0
-    system = KnownPHS(H, PHSStructure(4, J=J, R=torch.diag(as_f64([0, 0] + b)), G=G), dH)
-
-    def make():
-        return PHSStructure(4, J=SkewSymmetricMatrix(4, J), R=DiagonalDissipation(4, [0, 0, 1.0, 1.0], [False, False, True, True]), G=G)
+    true, make = _damped_two_body(b)
+    system = KnownPHS(H, true, dH)
 
     u = multisine([0.1, 0.06], [0.6, 1.7])
     return Case(
