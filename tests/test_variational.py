@@ -95,15 +95,24 @@ def test_predictive_matches_dense_formulas(small_data):
         torch.testing.assert_close(f_var.reshape(-1), (cov - jitter * torch.eye(14, dtype=DT)).diagonal(), rtol=0, atol=1e-9)
 
 
-def test_dense_inducing_grid_with_optimal_q_reproduces_the_exact_posterior(small_data):
+def _base(kind: str):
+    if kind == "se":
+        return None
+    return gpytorch.kernels.ScaleKernel(gpytorch.kernels.MaternKernel(nu=2.5, ard_num_dims=2)).to(DT)
+
+
+@pytest.mark.parametrize("kind", ["se", "matern52"])
+def test_dense_inducing_grid_with_optimal_q_reproduces_the_exact_posterior(small_data, kind):
+    """Also for the Matern-5/2 prior on H, whose closed-form cross-covariances both models use; its rougher paths
+    need a denser grid (the error falls from 0.39 at 15 x 15 to 0.20 at 25 x 25 and 0.05 at 35 x 35)."""
     x, y = small_data
     noise = 0.05**2
-    exact = ExactPHSModel(x, y, structure(), initialize=False)
+    exact = ExactPHSModel(x, y, structure(), initialize=False, base_kernel=_base(kind))
     set_hyperparameters(exact)
     exact.likelihood.noise = noise
     exact.eval()
-    Z = grid(-3.5, 3.5, 15)  # 225 inducing values of H cover the data region densely
-    model = VariationalPHSModel(Z, structure(), variational_distribution="cholesky")
+    Z = grid(-3.5, 3.5, 15 if kind == "se" else 35)  # 225 (1225) inducing values of H cover the data region densely
+    model = VariationalPHSModel(Z, structure(), variational_distribution="cholesky", base_kernel=_base(kind))
     set_hyperparameters(model)
     set_optimal_q(model, x, y.reshape(-1), torch.full((120,), noise, dtype=DT))
     model.eval()
@@ -114,9 +123,10 @@ def test_dense_inducing_grid_with_optimal_q_reproduces_the_exact_posterior(small
         f_e = exact.predict_derivative(xt)
         f_v = model.predict_derivative(xt)
     # H is identified up to a constant (the data see only grad H): compare centred values
-    torch.testing.assert_close(H_v - H_v.mean(), H_e - H_e.mean(), rtol=0, atol=2e-2)
-    torch.testing.assert_close(f_v, f_e, rtol=0, atol=2e-2)
-    assert float((f_v - f_e).abs().max()) < 0.02 * float(f_e.abs().max())
+    tol = 2e-2 if kind == "se" else 6e-2
+    torch.testing.assert_close(H_v - H_v.mean(), H_e - H_e.mean(), rtol=0, atol=tol)
+    torch.testing.assert_close(f_v, f_e, rtol=0, atol=tol)
+    assert float((f_v - f_e).abs().max()) < tol * float(f_e.abs().max())
 
 
 def test_elbo_is_a_lower_bound_of_the_exact_marginal_likelihood(small_data):
