@@ -390,8 +390,9 @@ def evaluate(case: Case, fitted: Fitted, samples: int, seed: int, cache: dict) -
                     with warnings.catch_warnings(record=True) as caught:
                         warnings.simplefilter("always")
                         paths = fitted.sample(test.x0, t, test.u, samples, 10_000 + seed)
-                    flagged = any("energies above the training data" in str(w.message) for w in caught)
-                    out.setdefault(f"energy_warnings_{where}", []).append(flagged)
+                    if "identification" in fitted.info:  # sample_identified's warning (the other recipes have none)
+                        flagged = any("energies above the training data" in str(w.message) for w in caught)
+                        out.setdefault(f"energy_warnings_{where}", []).append(flagged)
                     lo, hi = quantile_bands(paths)
                     inside = (truth >= lo) & (truth <= hi)  # (L, T, n)
                     for i, lv in enumerate(LEVELS):

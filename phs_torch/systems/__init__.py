@@ -8,7 +8,7 @@ from .known import KnownPHS, Trajectory, simulate
 from .magnet import magnet_gradient, magnet_hamiltonian, magnet_input, magnet_oscillator, magnet_training_data
 from .measured import MEASURED
 from .silverbox import SilverboxData, load_silverbox
-from .suite import SUITE, SUITE_CASES, get_suite_case
+from .suite import HELDOUT, HELDOUT_CASES, SUITE, SUITE_CASES, get_suite_case
 
 __all__ = [
     "CASES",
@@ -16,6 +16,8 @@ __all__ = [
     "KnownPHS",
     "MEASURED",
     "MSD_PARAMETERS",
+    "HELDOUT",
+    "HELDOUT_CASES",
     "SUITE",
     "SUITE_CASES",
     "SilverboxData",
