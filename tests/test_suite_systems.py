@@ -40,7 +40,8 @@ ALL_CASES = SUITE_CASES + HELDOUT_CASES
 
 @pytest.fixture(scope="module")
 def cases():
-    """Every case, with its clean training trajectories simulated once (the slow part, ~20 s)."""
+    """Every case (the suite and the held-out ones), with its clean training trajectories simulated once (the slow
+    part, ~40 s)."""
     out = {name: get_suite_case(name) for name in ALL_CASES}
     for case in out.values():
         case.clean_training()
