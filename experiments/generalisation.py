@@ -1,4 +1,5 @@
-"""Generalisation suite: GP-PHS identification on eight port-Hamiltonian systems nobody tuned for.
+"""Generalisation suite: GP-PHS identification on eight port-Hamiltonian systems nobody tuned for (and, with
+``--heldout``, on three more added after the defaults were chosen).
 
 For every system of :mod:`phs_torch.systems.suite`, noise seed and named *recipe* (how the library is
 used: data preparation, noise model, identification, sampling), this fits a model and reports
@@ -34,10 +35,16 @@ Recipes:
   Sec. 2.7): ``identify-basis2`` and ``identify-basis4`` (vague weights, variance 1e4 in standardised
   units), ``identify-basis4-learned`` (one weight variance per degree, by the marginal likelihood);
 * ``identify-hypermix``: ``identify`` with bands from a Laplace mixture over all hyperparameters
-  (:mod:`hyper_mixture`: 8 draws of the kernel, noise and J/R parameters, 8 paths each).
+  (:mod:`hyper_mixture`: 8 draws of the kernel, noise and J/R parameters, 8 paths each);
+* ``identify-hm52``: a Matern-5/2 prior on H (``identify(hamiltonian_kernel="matern52")``; no bands: the
+  library draws no Matern sample paths, :mod:`matern_features`).
+
+For ``identify``'s recipes the tables also count the tests on which ``sample_identified`` warned that the band
+rises above the training data's energies.
 
     python experiments/generalisation.py --recipes previous --seeds 0 1 2 3 4 --plain --json out.json
     python experiments/generalisation.py --systems pendulum rlc --seeds 0 --samples 32
+    python experiments/generalisation.py --heldout --recipes identify previous-prefit --plain --json h.json
     python experiments/generalisation.py --merge a.json b.json      # tables from saved runs
     python experiments/generalisation.py --merge a.json b.json --markdown --recipes identify   # the README's
 """
