@@ -52,12 +52,11 @@ def sample_identified(ident: Identification, x0: Any, t: Any, u: InputSignal = N
             posterior = None  # "auto": the point estimate where the Hessian is not positive definite
     paths = sample_hamiltonians(model, num_samples, seed=seed, num_features=num_features,
                                 structure_posterior=posterior)
-    x0 = torch.as_tensor(x0, dtype=torch.float64)
-    bands = sample_rollout(paths, st.states(x0), torch.as_tensor(t, dtype=torch.float64) / st.T, ident.model_input(u),
-                           energy=None, rtol=rtol, atol=atol)
+    x0, t = torch.as_tensor(x0, dtype=torch.float64), torch.as_tensor(t, dtype=torch.float64)
+    bands = sample_rollout(paths, st.states(x0), t / st.T, ident.model_input(u), energy=None, rtol=rtol, atol=atol)
     samples = st.data_states(bands.trajectories[:, :, 0] if x0.dim() == 1 else bands.trajectories)  # (T, S, [B,] n)
     if warn_energy is not None:
-        _warn_above_training_energy(ident, samples, torch.as_tensor(t, dtype=torch.float64), float(warn_energy))
+        _warn_above_training_energy(ident, samples, t, float(warn_energy))
     return samples
 
 

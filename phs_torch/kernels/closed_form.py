@@ -8,9 +8,9 @@ For :math:`k = s_f^2\, \varphi(\rho)`, :math:`\rho^2 = (x - x')^\top \Lambda^{-1
     \frac{\partial^2 k}{\partial x\, \partial x'^\top} = c_1\, \Lambda^{-1} - c_2\, v v^\top, \qquad
     c_1 = -s_f^2\, \varphi'(\rho) / \rho, \quad c_2 = -c_1'(\rho) / \rho,
 
-(:func:`radial_coefficients`; all three are smooth in :math:`\rho^2` or bounded at :math:`\rho = 0`):
+(:func:`radial_coefficients`; both are smooth in :math:`\rho^2` or bounded at :math:`\rho = 0`):
 
-* SE, :math:`\varphi = e^{-\rho^2/2}`: :math:`c_0 = c_1 = c_2 = k`;
+* SE, :math:`\varphi = e^{-\rho^2/2}`: :math:`c_1 = c_2 = k`;
 * Matern-5/2, :math:`u = \sqrt5 \rho`, :math:`\varphi = (1 + u + u^2/3) e^{-u}`:
   :math:`c_1 = \tfrac53 s_f^2 (1 + u) e^{-u}`, :math:`c_2 = \tfrac{25}{3} s_f^2 e^{-u}`.
 
@@ -71,12 +71,12 @@ def radial_hyperparameters(kernel: Kernel, n: int) -> tuple[RadialKind, Tensor, 
     return kind, scale_kernel.outputscale, inv_lam
 
 
-def radial_coefficients(kind: RadialKind, rho2: Tensor, scale: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    r"""``(c0 = k, c1, c2)`` (module doc) at squared scaled distances ``rho2``, times ``scale``
-    (broadcastable to ``rho2``). For the SE kernel the three are one tensor."""
+def radial_coefficients(kind: RadialKind, rho2: Tensor, scale: Tensor) -> tuple[Tensor, Tensor]:
+    r"""``(c1, c2)`` (module doc) at squared scaled distances ``rho2``, times ``scale`` (broadcastable to
+    ``rho2``). For the SE kernel both are k, one tensor. (k itself comes from the gpytorch kernel.)"""
     if kind == "se":
         k = scale * torch.exp(-0.5 * rho2)
-        return k, k, k
+        return k, k
     rho2 = rho2.clamp_min(0)
     # the clamp's zero gradient at rho = 0 is the right one: every term that differentiates rho there
     # multiplies v = 0 (sqrt's own derivative would be inf * 0)
@@ -84,13 +84,13 @@ def radial_coefficients(kind: RadialKind, rho2: Tensor, scale: Tensor) -> tuple[
     if kind == "matern52":
         u = math.sqrt(5.0) * rho
         e = scale * torch.exp(-u)
-        return e * (1 + u + u.square() / 3), e * (5.0 / 3.0) * (1 + u), e * (25.0 / 3.0)
+        return e * (5.0 / 3.0) * (1 + u), e * (25.0 / 3.0)
     raise ValueError(f"unknown radial kernel kind {kind!r}")
 
 
 def radial_terms(x1: Tensor, x2: Tensor, diag: bool, kind: RadialKind, scale: Tensor,
-                 inv_lam: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """c0, c1, c2 ``(..., N1, N2)`` and v = Lambda^{-1}(x1 - x2) ``(..., N1, N2, n)`` (``(..., N)``,
+                 inv_lam: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """c1, c2 ``(..., N1, N2)`` and v = Lambda^{-1}(x1 - x2) ``(..., N1, N2, n)`` (``(..., N)``,
     ``(..., N, n)`` with ``diag``)."""
     lam = inv_lam.unsqueeze(-2)  # (*batch, 1, n)
     if diag:
@@ -100,8 +100,8 @@ def radial_terms(x1: Tensor, x2: Tensor, diag: bool, kind: RadialKind, scale: Te
         diff = x1.unsqueeze(-2) - x2.unsqueeze(-3)  # (..., N1, N2, n)
         lam = lam.unsqueeze(-2)
         s = scale[..., None, None]
-    c0, c1, c2 = radial_coefficients(kind, (diff.pow(2) * lam).sum(-1), s)
-    return c0, c1, c2, diff * lam
+    c1, c2 = radial_coefficients(kind, (diff.pow(2) * lam).sum(-1), s)
+    return c1, c2, diff * lam
 
 
 def constant_blocks(D2: Tensor, DD: Tensor, pair_shape: torch.Size, kind: RadialKind, scale: Tensor, inv_lam: Tensor,
@@ -118,7 +118,7 @@ def constant_blocks(D2: Tensor, DD: Tensor, pair_shape: torch.Size, kind: Radial
         ``(..., *pair_shape, n, n)`` blocks.
     """
     n = inv_lam.shape[-1]
-    _, c1, c2 = radial_coefficients(kind, (D2 @ inv_lam.unsqueeze(-1)).squeeze(-1), scale.unsqueeze(-1))  # (..., P)
+    c1, c2 = radial_coefficients(kind, (D2 @ inv_lam.unsqueeze(-1)).squeeze(-1), scale.unsqueeze(-1))  # (..., P)
     eye = torch.eye(n, dtype=inv_lam.dtype, device=inv_lam.device)
     B1 = eye if A1 is None else A1
     B2 = eye if A2 is None else A2
@@ -127,7 +127,7 @@ def constant_blocks(D2: Tensor, DD: Tensor, pair_shape: torch.Size, kind: Radial
     P = (M1 @ B2.transpose(-1, -2)).reshape(*M1.shape[:-2], 1, n * n)
     kron = (M1[..., :, None, :, None] * M2[..., None, :, None, :]).reshape(*M1.shape[:-2], n * n, n * n)
     quad = DD @ kron.transpose(-1, -2)
-    if c1 is c2:  # SE: one coefficient
+    if kind == "se":  # one coefficient
         blocks = c1.unsqueeze(-1) * (P - quad)
     else:
         blocks = c1.unsqueeze(-1) * P - c2.unsqueeze(-1) * quad

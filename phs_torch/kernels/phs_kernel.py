@@ -223,7 +223,7 @@ class PHSKernel(Kernel):
         """
         self._check_inputs(x1, x2)
         if self.use_closed_form:
-            _, c1, _, r = radial_terms(x1, x2, False, *self.radial_hyperparameters())  # type: ignore[misc]
+            c1, _, r = radial_terms(x1, x2, False, *self.radial_hyperparameters())  # type: ignore[misc]
             dk = c1.unsqueeze(-1) * r  # d k / d x2 = c1 Lambda^{-1} (x1 - x2)
         else:
             _, dk, _ = autograd_terms(self.base_kernel, x1, x2, diag=False, hessian=False)

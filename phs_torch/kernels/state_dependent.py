@@ -77,7 +77,7 @@ def state_dependent_matrix(x1: Tensor, x2: Tensor, D2: Tensor, kind: RadialKind,
     P = V1f @ A2f.transpose(-1, -2)  # (..., N1 n, N2 n)
     E1 = u1 - V1f @ x2.transpose(-1, -2)  # (..., N1 n, N2)
     E2 = x1 @ V2f.transpose(-1, -2) - w2  # (..., N1, N2 n)
-    _, c1, c2 = radial_coefficients(kind, (D2 @ inv_lam.unsqueeze(-1)).squeeze(-1), scale.unsqueeze(-1))  # (..., N1 N2)
+    c1, c2 = radial_coefficients(kind, (D2 @ inv_lam.unsqueeze(-1)).squeeze(-1), scale.unsqueeze(-1))  # (..., N1 N2)
     c1, c2 = (c.reshape(*c.shape[:-1], N1, 1, N2, 1) for c in (c1, c2))
     P4 = P.unflatten(-1, (N2, n)).unflatten(-3, (N1, n))
     EE = E1.unflatten(-2, (N1, n)).unsqueeze(-1) * E2.unflatten(-1, (N2, n)).unsqueeze(-3)
@@ -102,7 +102,7 @@ def state_dependent_blocks(x1: Tensor, x2: Tensor, diag: bool, kind: RadialKind,
     def apply(A: Tensor | None, v: Tensor) -> Tensor:  # A v for v (..., n), without tiny batched matmuls
         return v if A is None else (A * v.unsqueeze(-2)).sum(-1)
 
-    _, c1, c2, r = radial_terms(x1, x2, diag, kind, scale, inv_lam)
+    c1, c2, r = radial_terms(x1, x2, diag, kind, scale, inv_lam)
     A1r, A2r = apply(A1, r), apply(A2, r)
     lam = torch.diag_embed(inv_lam)  # (*batch, n, n)
     P = lam.unsqueeze(-3) if diag else lam.unsqueeze(-3).unsqueeze(-3)
