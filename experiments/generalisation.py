@@ -160,12 +160,12 @@ def recipe_identify(case: Case, trajs, seed: int, options: dict | None = None, p
     except ImportError as err:
         raise RuntimeError("recipe 'identify' needs phs_torch.training.identify, which this checkout of phs_torch "
                            "does not have yet; run another recipe (e.g. --recipes previous)") from err
-    try:
-        from phs_torch.bands import sample_identified
-    except ImportError:
-        sample_identified = None
-    if not bands:
-        sample_identified = None
+    sample_identified, skipped = None, "no sample paths for this recipe"
+    if bands:
+        try:
+            from phs_torch.bands import sample_identified
+        except ImportError:
+            skipped = "phs_torch.bands.sample_identified is not in this checkout"
     structure = case.make_structure()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -175,7 +175,7 @@ def recipe_identify(case: Case, trajs, seed: int, options: dict | None = None, p
     if python:
         info["python_warnings"] = python
     if sample_identified is None:
-        info["bands"] = "skipped: no sample paths for this recipe" if not bands else "skipped: phs_torch.bands.sample_identified is not in this checkout"
+        info["bands"] = f"skipped: {skipped}"
 
     def H(x: Tensor) -> Tensor:
         with torch.no_grad():
