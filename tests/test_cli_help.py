@@ -28,9 +28,19 @@ def _help(args, capsys) -> str:
 def test_main_help_lists_every_subcommand(capsys):
     text = _help(["--help"], capsys)
     assert _help([], capsys) == text
-    for name in ("fit", "validate", "test", "predict", "rollout", "simulate"):
+    for name in ("fit", "validate", "test", "predict", "identify", "rollout", "simulate"):
         assert re.search(rf"^  {name} +\S", text, re.M), name
-    assert list(COMMANDS) == ["fit", "validate", "test", "predict", "rollout", "simulate"]
+    assert list(COMMANDS) == ["fit", "validate", "test", "predict", "identify", "rollout", "simulate"]
+
+
+def test_identify_help_names_every_identify_option(capsys):
+    from phs_torch.cli.identify import IDENTIFY_OPTIONS
+
+    text = " ".join(_help(["identify", "--help"], capsys).split())
+    for name in ("--structure", "--data.path", "--data.source", "--options", "--out", "--summary"):
+        assert name in text, name
+    for name in IDENTIFY_OPTIONS:
+        assert name in text, name
 
 
 def test_fit_help_is_short_and_names_real_options(capsys):

@@ -44,15 +44,15 @@ def check_solver(method: str, rtol: float | None, atol: float | None) -> dict[st
 
 def check_sampling(num_samples: int, level: float, num_features: int | None, structure_posterior: str) -> None:
     """``--num_samples`` >= 0, ``--level`` in (0, 1), ``--num_features`` positive and even,
-    ``--structure_posterior`` none or laplace."""
+    ``--structure_posterior`` auto, none or laplace."""
     if num_samples < 0:
         raise ConfigError(f"num_samples: must be >= 0; got {num_samples}")
     if not 0 < level < 1:
         raise ConfigError(f"level: must be in (0, 1), e.g. 0.95; got {level}")
     if num_features is not None and (num_features < 2 or num_features % 2):
         raise ConfigError(f"num_features: must be a positive even number (cosine and sine pairs); got {num_features}")
-    if structure_posterior not in ("none", "laplace"):
-        raise ConfigError(f"structure_posterior: must be 'none' or 'laplace'; got {structure_posterior!r}")
+    if structure_posterior not in ("auto", "none", "laplace"):
+        raise ConfigError(f"structure_posterior: must be 'auto', 'none' or 'laplace'; got {structure_posterior!r}")
 
 
 def check_device(device: str) -> torch.device:

@@ -113,8 +113,9 @@ def check_posterior(structure_posterior: str, info: CheckpointInfo) -> None:
 
 
 def sample_options(structure_posterior: str, num_features: int | None) -> dict[str, Any]:
-    """The keyword arguments of ``sample_hamiltonians`` from the command's options."""
-    options: dict[str, Any] = {} if structure_posterior == "none" else {"structure_posterior": structure_posterior}
+    """The keyword arguments of ``sample_hamiltonians`` from the command's options (``auto``: a checkpoint's
+    samples keep the learned J/R)."""
+    options: dict[str, Any] = {} if structure_posterior in ("none", "auto") else {"structure_posterior": structure_posterior}
     if num_features is not None:
         options["num_features"] = num_features
     return options

@@ -3,12 +3,14 @@
 Subcommands (``phs-torch --help`` lists them): ``fit``, ``validate``, ``test``, ``predict`` are
 LightningCLI subcommands driven by YAML configs (:mod:`phs_torch.cli.fit`); ``rollout`` and
 ``simulate`` load a checkpoint and integrate it (:mod:`phs_torch.cli.rollout`,
-:mod:`phs_torch.cli.simulate`)::
+:mod:`phs_torch.cli.simulate`); ``identify`` runs the robust identification from a config
+(:mod:`phs_torch.cli.identify`), whose file ``rollout`` integrates too::
 
     phs-torch fit --config magnet_exact
     phs-torch fit --config magnet_exact --data.path data/magnet.npz
     phs-torch fit --config magnet_exact --ckpt_path last --trainer.max_epochs 2
     phs-torch rollout --ckpt_path CKPT --x0 "[-3, 0]" --t_end 100 --dt 0.01 --out rollout.npz
+    phs-torch identify --config magnet_identify
     phs-torch simulate --ckpt_path CKPT --input signal.npz --out response.npz
 
 ``--config`` takes a file or the name of a config shipped with the package
@@ -27,13 +29,14 @@ from ..errors import ConfigError
 from .configs import resolve_config_arguments, shipped_configs
 from .fit import PHSCLI
 from .help import COMMANDS, lightning_help, main_help
+from .identify import main as identify_main
 from .rollout import main as rollout_main
 from .simulate import main as simulate_main
 
 __all__ = ["PHSCLI", "main", "run"]
 
 _LIGHTNING = ("fit", "validate", "test", "predict")
-_OWN = {"rollout": rollout_main, "simulate": simulate_main}
+_OWN = {"identify": identify_main, "rollout": rollout_main, "simulate": simulate_main}
 _VERSION = "0.1.0"
 
 #: Lightning warnings that say nothing to a phs-torch user: the empty validation loader of a run without

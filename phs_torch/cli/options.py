@@ -17,9 +17,10 @@ SHARED_OPTIONS: list[tuple[str, Any, Any, str]] = [
     ("num_samples", int, 0, "posterior Hamiltonian samples for the bands (0: the posterior-mean model only)"),
     ("seed", int, 0, "seed of the samples"),
     ("level", float, 0.95, "central probability of the band: 0.95 is the 2.5 % to 97.5 % quantiles"),
-    ("structure_posterior", Literal["none", "laplace"], "none",
+    ("structure_posterior", Literal["auto", "none", "laplace"], "auto",
      "none: every sample keeps the learned J/R; laplace: J/R drawn per sample from a Laplace approximation "
-     "(exact models only; wider bands)"),
+     "(exact models only; wider bands); auto: laplace for an identification file of a constant structure "
+     "(as sample_identified), none for a checkpoint"),
     ("num_features", int | None, None, "random Fourier features per sample, even (default: phs_torch.sampling's, 2048)"),
     ("method", str, "dopri5", "torchdiffeq ODE solver, e.g. dopri5, dopri8, rk4, euler"),
     ("rtol", float | None, None,

@@ -34,7 +34,8 @@ from ..dynamics import time_grid
 from ..errors import ConfigError
 from ..lightning import load_phs_checkpoint
 from .checks import check_device, check_grid, check_memory, check_sampling, check_solver, check_states
-from .integration import check_posterior, inspect_checkpoint, integrate, sample_options, true_trajectory, write_outputs
+from .identify import inspect_model_file, is_identification_file, rollout_identification
+from .integration import check_posterior, integrate, sample_options, true_trajectory, write_outputs
 from .options import build_parser, parse_command
 
 __all__ = ["main", "rollout_checkpoint"]
@@ -42,7 +43,7 @@ __all__ = ["main", "rollout_checkpoint"]
 RolloutResult = dict[str, np.ndarray]
 
 _OWN: list[tuple[str, Any, Any, str]] = [
-    ("ckpt_path", str, ..., "a checkpoint written by phs-torch fit"),
+    ("ckpt_path", str, ..., "a checkpoint written by phs-torch fit, or an identification file by phs-torch identify"),
     ("x0", list[float] | list[list[float]], ..., 'the initial state, n numbers ("[-3, 0]"), or several ("[[-3, 0], [2, 1]]")'),
     ("t_end", float, 100.0, "the last output time"),
     ("dt", float, 0.01, "the step of the output times t_start, t_start + dt, ..., t_end (the solver's steps are adaptive)"),
@@ -59,7 +60,7 @@ def _prepare(ckpt_path: str, x0: Any, t_end: float, dt: float, t_start: float, u
     solver = check_solver(method, rtol, atol)
     dev = check_device(device)
     points = check_grid(t_end, dt, t_start)
-    info = inspect_checkpoint(ckpt_path)
+    info = inspect_model_file(ckpt_path)
     x0_t = check_states(x0, info.n)
     check_posterior(structure_posterior, info)
     u_t = None
@@ -82,7 +83,7 @@ def rollout_checkpoint(
     num_samples: int = 0,
     seed: int = 0,
     level: float = 0.95,
-    structure_posterior: str = "none",
+    structure_posterior: str = "auto",
     num_features: int | None = None,
     u: list[float] | None = None,
     method: str = "dopri5",
@@ -95,14 +96,19 @@ def rollout_checkpoint(
     plot, ``truth (T, [B,] n)`` when the checkpoint's data came from a known system)."""
     checked = _prepare(ckpt_path, x0, t_end, dt, t_start, u, num_samples, level, num_features, structure_posterior,
                        method, rtol, atol, device)
-    module = load_phs_checkpoint(ckpt_path, map_location=checked["device"])
     t = time_grid(t_end, dt, t_start)
     u_t, info = checked["u"], checked["info"]
-    model_u = None if u_t is None else info.model_inputs(u_t).to(checked["device"])
-    result = integrate(module, info.model_states(checked["x0"]), info.model_time(t), model_u,
-                       num_samples=num_samples, seed=seed, level=level,
-                       sample_options=sample_options(structure_posterior, num_features),
-                       solver=checked["solver"], progress=progress)
+    if is_identification_file(ckpt_path):  # in the data's units already
+        result = rollout_identification(ckpt_path, checked["x0"], t, u_t, num_samples=num_samples, seed=seed,
+                                        level=level, structure_posterior=structure_posterior,
+                                        num_features=num_features, solver=checked["solver"], device=checked["device"])
+    else:
+        module = load_phs_checkpoint(ckpt_path, map_location=checked["device"])
+        model_u = None if u_t is None else info.model_inputs(u_t).to(checked["device"])
+        result = integrate(module, info.model_states(checked["x0"]), info.model_time(t), model_u,
+                           num_samples=num_samples, seed=seed, level=level,
+                           sample_options=sample_options(structure_posterior, num_features),
+                           solver=checked["solver"], progress=progress)
     truth = true_trajectory(info, checked["x0"], t, u_t)
     arrays: RolloutResult = {
         "t": t.numpy(),
@@ -132,4 +138,4 @@ def main(argv: list[str] | None = None) -> Path:
     options, outputs = parse_command(parser, argv)
     arrays = rollout_checkpoint(**options)
     return write_outputs(arrays, arrays, outputs["out"], outputs["png"], plot=outputs["plot"],
-                         info=inspect_checkpoint(options["ckpt_path"]), truth=arrays.get("truth"), what="rollout")
+                         info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="rollout")

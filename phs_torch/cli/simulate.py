@@ -39,10 +39,10 @@ from ..dynamics import INTERPOLATIONS, RecordedInput
 from ..errors import ConfigError
 from ..lightning import load_phs_checkpoint
 from .checks import check_device, check_memory, check_sampling, check_solver, check_states
+from .identify import inspect_model_file, is_identification_file, rollout_identification
 from .integration import (
     CheckpointInfo,
     check_posterior,
-    inspect_checkpoint,
     integrate,
     sample_options,
     true_trajectory,
@@ -53,7 +53,7 @@ from .options import build_parser, parse_command
 __all__ = ["InputFile", "main", "read_input_file", "simulate_checkpoint"]
 
 _OWN: list[tuple[str, Any, Any, str]] = [
-    ("ckpt_path", str, ..., "a checkpoint written by phs-torch fit"),
+    ("ckpt_path", str, ..., "a checkpoint written by phs-torch fit, or an identification file by phs-torch identify"),
     ("input", str, ..., "an .npz with t (T,), u (T, m) (or (T,) for m = 1) and optionally x0 (n,)"),
     ("x0", list[float] | None, None, "the initial state, n numbers (default: the file's x0, else x = 0)"),
     ("interpolation", Literal["zoh", "linear", "cubic"] | None, None,
@@ -127,7 +127,7 @@ def simulate_checkpoint(
     num_samples: int = 0,
     seed: int = 0,
     level: float = 0.95,
-    structure_posterior: str = "none",
+    structure_posterior: str = "auto",
     num_features: int | None = None,
     method: str = "dopri5",
     rtol: float | None = None,
@@ -141,7 +141,7 @@ def simulate_checkpoint(
     if interpolation is not None and interpolation not in INTERPOLATIONS:
         raise ConfigError(f"interpolation: must be one of {', '.join(INTERPOLATIONS)}; got {interpolation!r}")
     dev = check_device(device)
-    info = inspect_checkpoint(ckpt_path)
+    info = inspect_model_file(ckpt_path)
     check_posterior(structure_posterior, info)
     arrays = read_input_file(input, info)
     if x0 is not None:
@@ -159,10 +159,15 @@ def simulate_checkpoint(
         u = RecordedInput(t, recorded, **kwargs)
         # a model trained in standardised units sees the input in them: its time and values converted
         model_u = u if info.units is None else RecordedInput(info.model_time(t), info.model_inputs(recorded), **kwargs)
-    module = load_phs_checkpoint(ckpt_path, map_location=dev)
-    result = integrate(module, info.model_states(start), info.model_time(t), None if model_u is None else model_u.to(dev),
-                       num_samples=num_samples, seed=seed, level=level,
-                       sample_options=sample_options(structure_posterior, num_features), solver=solver, progress=progress)
+    if is_identification_file(ckpt_path):  # in the data's units already
+        result = rollout_identification(ckpt_path, start, t, u, num_samples=num_samples, seed=seed, level=level,
+                                        structure_posterior=structure_posterior, num_features=num_features, solver=solver,
+                                        device=dev)
+    else:
+        module = load_phs_checkpoint(ckpt_path, map_location=dev)
+        result = integrate(module, info.model_states(start), info.model_time(t), None if model_u is None else model_u.to(dev),
+                           num_samples=num_samples, seed=seed, level=level,
+                           sample_options=sample_options(structure_posterior, num_features), solver=solver, progress=progress)
     out = {
         "t": arrays["t"],
         "mean": info.data_states(result.mean).cpu().numpy(),
@@ -193,5 +198,5 @@ def main(argv: list[str] | None = None) -> Path:
     arrays = simulate_checkpoint(**options)
     plotted = {**arrays, "samples": np.moveaxis(arrays["samples"], 0, 1)}
     return write_outputs(arrays, plotted, outputs["out"], outputs["png"], plot=outputs["plot"],
-                         info=inspect_checkpoint(options["ckpt_path"]), truth=arrays.get("truth"), what="simulation",
+                         info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="simulation",
                          title=f"response to {Path(options['input']).name} from x(0) = {arrays['x0'].tolist()}")

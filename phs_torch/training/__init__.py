@@ -1,7 +1,8 @@
 """Fitting GP-PHS models: exact marginal likelihood (full batch), the variational ELBO (minibatches),
 the collapsed sparse bound (full data, L-BFGS), multi-start, the Laplace approximation of J/R and the entries'
 standard errors, warnings for entries at a bound, the polynomial pre-fit start, explicit polynomial basis
-functions of H, and :func:`identify` (the robust default pipeline)."""
+functions of H, and :func:`identify` (the robust default pipeline), saved and loaded by
+:func:`save_identification` / :func:`load_identification`."""
 
 from .basis import BasisPrior, basis_design, basis_marginal_loss, condition_on_basis
 from .bounds import AT_BOUND_RTOL, boundary_messages, warn_at_bounds
@@ -24,14 +25,23 @@ from .optimizers import (
 )
 from .prefit import PrefitResult, prefit_start, prefit_structure, structure_parameters
 from .results import FitResult, VariationalFitResult
+from .storage import (
+    IDENTIFICATION_FORMAT,
+    IdentificationFileError,
+    load_identification,
+    read_identification_file,
+    save_identification,
+)
 from .variational import fit_variational, variational_elbo_loss
 
 __all__ = [
     "AT_BOUND_RTOL",
+    "IDENTIFICATION_FORMAT",
     "VARIATIONAL_DEFAULTS",
     "BasisPrior",
     "FitResult",
     "Identification",
+    "IdentificationFileError",
     "PrefitResult",
     "StructurePosterior",
     "VariationalDefaults",
@@ -51,8 +61,11 @@ __all__ = [
     "identify",
     "laplace_structure",
     "lbfgs",
+    "load_identification",
     "prefit_start",
     "prefit_structure",
+    "read_identification_file",
+    "save_identification",
     "set_optimal_variational_distribution",
     "split_variational_parameters",
     "structure_parameters",

@@ -42,6 +42,11 @@ class Identification:
             self._posterior = laplace_structure(self.model)
         return self._posterior
 
+    def to(self, device: torch.device | str) -> Identification:
+        """This identification on ``device`` (the model moves in place; cached posteriors are dropped)."""
+        return Identification(self.model.to(device), self.structure, self.standardisation.to(device),
+                              self.estimate.to(device), list(self.warnings), self.seconds, dict(self.info))
+
     def hamiltonian(self, x: Tensor) -> Tensor:
         """Posterior-mean H at ``x (M, n)`` in the data's units (up to an additive constant): ``(M,)``."""
         with torch.no_grad():

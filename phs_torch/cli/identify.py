@@ -1,0 +1,204 @@
+"""``phs-torch identify``: :func:`phs_torch.training.identify` (the robust identification) from a YAML config.
+
+Reads trajectories from a file (``.npz``/``.csv``, the layout of ``phs-torch fit``'s ``data.path``) or
+simulates a known system's data set, identifies H and the learnable J/R/G entries of the config's structure,
+prints the entries with their standard errors and every warning, and writes
+
+* the identification file (``--out``, ``.pt``; :func:`phs_torch.training.load_identification` reads it back
+  exactly, and ``phs-torch rollout --ckpt_path`` integrates it with calibrated bands,
+  :func:`phs_torch.bands.sample_identified`);
+* a JSON summary next to it (``--summary``): entries, standard errors, warnings, timings.
+
+Example::
+
+    phs-torch identify --config magnet_identify
+    phs-torch identify --config magnet_identify --data.path my_data.npz --out my_system.pt
+    phs-torch rollout --ckpt_path magnet_identify.pt --x0 "[-3, 0]" --t_end 100 --num_samples 64 --out rollout.npz
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import torch
+from jsonargparse import ActionConfigFile, ArgumentParser
+
+from ..bands import quantiles, sample_identified
+from ..errors import ConfigError
+from ..settings import NUM_THREADS_ENV, apply_thread_policy
+from ..structure import build_structure
+from ..systems import MEASURED, get_case
+from ..training import (
+    IDENTIFICATION_FORMAT,
+    Identification,
+    identify,
+    load_identification,
+    read_identification_file,
+    save_identification,
+)
+from ..trajectories import read_trajectory_file, trajectory_set
+from .configs import resolve_config_arguments
+from .integration import CheckpointInfo, Integrated, inspect_checkpoint
+
+__all__ = ["IDENTIFY_OPTIONS", "identify_from_config", "inspect_identification", "is_identification_file",
+           "inspect_model_file", "main", "rollout_identification"]
+
+#: identify()'s keyword arguments a config may set (``options:``), with their defaults
+IDENTIFY_OPTIONS: dict[str, Any] = {
+    name: p.default for name, p in inspect.signature(identify).parameters.items() if p.kind is inspect.Parameter.KEYWORD_ONLY
+}
+
+
+def build_parser() -> ArgumentParser:
+    parser = ArgumentParser(prog="phs-torch identify", description=(
+        "Identify H and the learnable J/R/G entries of a port-Hamiltonian system from noisy trajectories "
+        "(phs_torch.training.identify: Matern-5/2 time-GP derivatives with their joint error model, units "
+        "standardised, polynomial pre-fit start, exact marginal likelihood); writes the identification (.pt) "
+        "and a JSON summary."))
+    parser.add_argument("--config", action=ActionConfigFile, help="a YAML file with these options (or a shipped config's name)")
+    parser.add_argument("--structure", type=dict, required=True, help="the structure spec (n, J, R, G; see phs-torch fit --help)")
+    parser.add_argument("--data.path", type=str | None, default=None, help="a trajectory file (.npz or .csv: t, x, [u, trajectory])")
+    parser.add_argument("--data.source", type=str | None, default=None,
+                        help="a known system whose data set is simulated when there is no data.path (e.g. magnet)")
+    parser.add_argument("--data.source_options", type=dict, default={}, help="options of the simulated data set (e.g. seed)")
+    parser.add_argument("--options", type=dict, default={},
+                        help=f"identify()'s keyword arguments, e.g. {{time_kernel: matern72}}: {', '.join(IDENTIFY_OPTIONS)}")
+    parser.add_argument("--out", type=str, default="identification.pt", help="the identification file (.pt)")
+    parser.add_argument("--summary", type=str | None, default=None, help="the JSON summary (default: --out with .json)")
+    parser.add_argument("--num_threads", type=int | None, default=None,
+                        help=f"torch CPU threads (default: ${NUM_THREADS_ENV}, else 1 on machines with <= 2 cores)")
+    return parser
+
+
+def _trajectories(path: str | None, source: str | None, source_options: dict[str, Any]):
+    if path is not None:
+        return trajectory_set(read_trajectory_file(path), str(path)), Path(path).name
+    if source is None:
+        raise ConfigError("data.path: give a trajectory file (data.path) or a known system to simulate (data.source)")
+    make = MEASURED[source] if source in MEASURED else get_case(source, "data.source").make_data
+    try:
+        arrays = make(**source_options)
+    except TypeError as err:
+        raise ConfigError(f"data.source_options: {err}") from None
+    return trajectory_set(arrays, f"data.source={source}"), source
+
+
+def _check_options(options: dict[str, Any]) -> dict[str, Any]:
+    unknown = sorted(set(options) - set(IDENTIFY_OPTIONS))
+    if unknown:
+        raise ConfigError(f"options: unknown identify() option(s) {unknown}; known: {', '.join(IDENTIFY_OPTIONS)}")
+    return dict(options)
+
+
+def identify_from_config(structure: dict[str, Any], data: dict[str, Any], options: dict[str, Any] | None = None,
+                         out: str | Path = "identification.pt", summary: str | Path | None = None) -> Identification:
+    """What ``phs-torch identify`` does (see the module doc); returns the identification."""
+    out = Path(out)
+    if out.suffix != ".pt":
+        raise ConfigError(f"out: must end in .pt; got {out}")
+    summary = out.with_suffix(".json") if summary is None else Path(summary)
+    if summary.suffix != ".json":
+        raise ConfigError(f"summary: must end in .json; got {summary}")
+    kwargs = _check_options(options or {})
+    built = build_structure(structure)  # spec errors name their field
+    trajs, source = _trajectories(data.get("path"), data.get("source"), dict(data.get("source_options") or {}))
+    if trajs.n != built.n:
+        raise ConfigError(f"structure.n: {built.n}, but the states of {trajs.source} have {trajs.n} components")
+    if trajs.m != built.m:
+        raise ConfigError(f"structure.G: the structure has m = {built.m} input(s); {trajs.source} has {trajs.m} input column(s) u")
+    if trajs.dx is not None:
+        print("[phs_torch] the data hold measured derivatives dx; identify estimates them from the states (dx unused)")
+    count = f"{len(trajs.t)} trajector{'y' if len(trajs.t) == 1 else 'ies'}"
+    print(f"[phs_torch] identifying from {trajs.source}: {count}, "
+          f"{trajs.num_points} points, n = {built.n}, m = {built.m}", flush=True)
+    began = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # identify's warnings are kept in ident.warnings and printed below
+        ident = identify(list(trajs.t), list(trajs.x), built, None if trajs.u is None else list(trajs.u), **kwargs)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_identification(ident, out, structure_spec=structure, source=data.get("source") if data.get("path") is None else None)
+    report = _report(ident, source, time.perf_counter() - began)
+    summary.parent.mkdir(parents=True, exist_ok=True)
+    summary.write_text(json.dumps(report, indent=2) + "\n")
+    for line in _lines(report):
+        print(line)
+    print(f"[phs_torch] identification written to {out}, summary to {summary}", flush=True)
+    return ident
+
+
+def _report(ident: Identification, source: str, seconds: float) -> dict[str, Any]:
+    entries = {name: {"value": v, "standard_error": se} for name, (v, se) in ident.entry_standard_errors().items()}
+    return {"source": source, "entries": entries, "warnings": list(ident.warnings), "seconds": seconds,
+            "evaluations": ident.info.get("evaluations"), "loss": ident.info.get("loss")}
+
+
+def _lines(report: dict[str, Any]) -> list[str]:
+    lines = [f"learned entries ({report['seconds']:.1f} s, {report['evaluations']} marginal-likelihood evaluations):"]
+    lines += [f"  {name} = {e['value']:.6g} +- {e['standard_error']:.2g}" for name, e in report["entries"].items()] or ["  (none)"]
+    lines += [f"warning: {w}" for w in report["warnings"]]
+    return lines
+
+
+def main(argv: list[str] | None = None) -> Identification:
+    """Entry point of ``phs-torch identify``."""
+    parser = build_parser()
+    options = parser.parse_args(resolve_config_arguments(list(argv or []))).as_dict()
+    try:
+        apply_thread_policy(options["num_threads"])
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
+    return identify_from_config(options["structure"], options["data"], options["options"], options["out"], options["summary"])
+
+
+# ------------------------------------------------------------------ rollout of an identification file
+def is_identification_file(path: str | Path) -> bool:
+    """Whether ``path`` is a file :func:`~phs_torch.training.save_identification` wrote (rather than a checkpoint)."""
+    try:
+        return read_identification_file(path)["format"] == IDENTIFICATION_FORMAT
+    except ConfigError:
+        return False
+
+
+def inspect_identification(path: str | Path) -> CheckpointInfo:
+    """The facts ``rollout`` checks its options against, for an identification file."""
+    archive = read_identification_file(path)
+    saved, source = archive["structure"], archive.get("source")
+    case = None
+    if source is not None and source not in MEASURED:
+        candidate = get_case(source, "source (of the identification)")
+        system = candidate.system()
+        case = candidate if (system.n, system.structure.m) == (saved["n"], saved["m"]) else None
+    return CheckpointInfo(str(path), saved["n"], saved["m"], True, case)
+
+
+def inspect_model_file(path: str | Path) -> CheckpointInfo:
+    """The facts of a checkpoint (:func:`~phs_torch.cli.integration.inspect_checkpoint`) or of an identification file."""
+    return inspect_identification(path) if is_identification_file(path) else inspect_checkpoint(path)
+
+
+def rollout_identification(path: str | Path, x0: Any, t: Any, u: Any, *, num_samples: int, seed: int, level: float,
+                           structure_posterior: str, num_features: int | None, solver: dict[str, Any],
+                           device: torch.device | str = "cpu") -> Integrated:
+    """The posterior-mean trajectory of the identification in ``path`` and, with samples, the central ``level``
+    band of :func:`~phs_torch.bands.sample_identified` (``structure_posterior``: auto, none or laplace); all in
+    the data's units, on ``device``. The solver's ``method`` applies to the mean model (the samples use dopri5)."""
+    ident = load_identification(path, map_location=device)
+    x0, t = torch.as_tensor(x0, dtype=torch.float64).to(device), torch.as_tensor(t, dtype=torch.float64).to(device)
+    if u is not None and hasattr(u, "to"):  # a constant input or a RecordedInput
+        u = u.to(device)
+    mean = ident.rollout(x0, t, u, **solver)
+    if num_samples == 0:
+        return Integrated(t, mean, mean, mean, mean, mean.new_zeros(mean.shape[0], 0, *mean.shape[1:]))
+    options: dict[str, Any] = {"structure_posterior": {"none": None}.get(structure_posterior, structure_posterior)}
+    if num_features is not None:
+        options["num_features"] = num_features
+    options.update({k: solver[k] for k in ("rtol", "atol") if k in solver})
+    samples = sample_identified(ident, x0, t, u, num_samples=num_samples, seed=seed, **options)
+    p = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=samples.dtype)
+    lower, upper = quantiles(samples, p, dim=1)
+    return Integrated(t, mean, samples.mean(1), lower, upper, samples)

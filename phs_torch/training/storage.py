@@ -1,0 +1,196 @@
+"""Saving and loading an :class:`~phs_torch.training.Identification`: the file rebuilds it exactly.
+
+:func:`save_identification` writes one ``torch.save`` archive of tensors, numbers and strings only (read back
+with ``torch.load(weights_only=True)``, so a file runs no pickled code):
+
+* the standardised model's training data and ``state_dict`` (gpytorch's ``ExactGP`` keeps its data outside
+  the state dict; :meth:`~phs_torch.models.ExactPHSModel.training_payload`), with the errors-in-variables
+  covariance stored as its per-trajectory diagonal blocks (it is block diagonal: trajectories are independent);
+* the standardisation ``(mu, D, T, c)``, the derivative estimate, the warnings, timings and ``info``;
+* the structure's spec (:func:`~phs_torch.structure.build_structure`) when one is given, so that
+  :func:`load_identification` can rebuild the structure itself.
+
+A structure built in code (a state-dependent J/R module, say) is not pickled: pass a new one of the same form
+to :func:`load_identification`, as with ``module.load_state_dict``; its learned values come from the file.
+Predictions of the loaded identification equal the saved one's bit for bit (``tests/test_identify_storage.py``).
+"""
+
+from __future__ import annotations
+
+import zipfile
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+import torch
+from gpytorch.kernels import MaternKernel, ScaleKernel
+from torch import Tensor
+
+from ..derivatives import DerivativeEstimate
+from ..errors import ConfigError
+from ..models import ExactPHSModel
+from ..noise import DenseNoiseGaussianLikelihood
+from ..structure import PHSStructure, Standardisation, StandardisedStructure, build_structure
+from .identification import Identification
+
+__all__ = ["IDENTIFICATION_FORMAT", "IdentificationFileError", "load_identification", "read_identification_file",
+           "save_identification"]
+
+#: the ``format`` entry of an identification file (a later layout gets a new number)
+IDENTIFICATION_FORMAT = "phs_torch.identification/1"
+_COVARIANCE = "likelihood.fixed_covariance"
+
+
+class IdentificationFileError(ConfigError):
+    """A file that is not a saved identification, or one that does not fit the structure it is loaded into."""
+
+
+def save_identification(ident: Identification, path: str | Path, *, structure_spec: dict[str, Any] | None = None,
+                        source: str | None = None) -> Path:
+    """Write ``ident`` to ``path`` (see the module doc) and return the path.
+
+    Args:
+        structure_spec: the spec ``ident.structure`` was built from (:func:`~phs_torch.structure.build_structure`);
+            stored so that :func:`load_identification` needs no structure. It is checked against the structure.
+        source: where the data came from (e.g. a file name or a known system), kept for the reader.
+    """
+    if not isinstance(ident, Identification):
+        raise TypeError(f"`ident` must be an Identification (from phs_torch.training.identify); got {type(ident).__name__}")
+    model = ident.model
+    if structure_spec is not None:
+        _check_spec(structure_spec, model.structure.original)
+    state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+    covariance = state.pop(_COVARIANCE)
+    lengths = ident.estimate.lengths
+    payload = {k: v if not isinstance(v, Tensor) else v.cpu() for k, v in model.training_payload().items()}
+    archive = {
+        "format": IDENTIFICATION_FORMAT,
+        "payload": payload,
+        "state_dict": state,
+        "covariance_blocks": _diagonal_blocks(covariance, lengths, model.n),
+        "hamiltonian_kernel": _kernel_kind(model),
+        "standardisation": {"mu": ident.standardisation.mu.cpu(), "D": ident.standardisation.D.cpu(),
+                            "T": float(ident.standardisation.T), "c": float(ident.standardisation.c)},
+        "estimate": {f.name: _cpu(getattr(ident.estimate, f.name)) for f in fields(DerivativeEstimate)},
+        "structure_spec": None if structure_spec is None else dict(structure_spec),
+        "structure": {"n": model.n, "m": model.structure.m, "constant": model.structure.is_constant},
+        "source": source,
+        "warnings": list(ident.warnings),
+        "seconds": float(ident.seconds),
+        "info": _plain(ident.info),
+    }
+    path = Path(path)
+    torch.save(archive, path)
+    return path
+
+
+def read_identification_file(path: str | Path) -> dict[str, Any]:
+    """The archive of an identification file, checked to be one (no model is built)."""
+    path = Path(path)
+    if not path.is_file():
+        raise IdentificationFileError(f"identification file not found: {path}")
+    if not zipfile.is_zipfile(path):
+        raise IdentificationFileError(f"{path} is not an identification file (not a torch.save archive)")
+    try:
+        archive = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001  (a damaged archive: say which file)
+        raise IdentificationFileError(f"{path} could not be read as an identification file: {err}") from None
+    if not isinstance(archive, dict) or archive.get("format") != IDENTIFICATION_FORMAT:
+        found = archive.get("format") if isinstance(archive, dict) else type(archive).__name__
+        raise IdentificationFileError(f"{path} is not an identification file of format {IDENTIFICATION_FORMAT!r} "
+                                      f"(found {found!r}; a Lightning checkpoint is read by load_phs_checkpoint)")
+    return archive
+
+
+def load_identification(path: str | Path, structure: PHSStructure | None = None, *,
+                        map_location: str | torch.device | None = None) -> Identification:
+    """The :class:`~phs_torch.training.Identification` saved in ``path``.
+
+    Args:
+        structure: a new structure of the same form as the saved one (its values are overwritten by the file's);
+            None: built from the spec saved with the file (an error if there is none).
+        map_location: the device to load onto (default: CPU).
+    """
+    archive = read_identification_file(path)
+    saved = archive["structure"]
+    if structure is None:
+        if archive["structure_spec"] is None:
+            raise IdentificationFileError(f"`structure`: {path} was saved without a structure spec; pass a new "
+                                          "structure of the same form as the one identified")
+        structure = build_structure(archive["structure_spec"])
+    if not isinstance(structure, PHSStructure):
+        raise TypeError(f"`structure` must be a PHSStructure; got {type(structure).__name__}")
+    if (structure.n, structure.m, structure.is_constant) != (saved["n"], saved["m"], saved["constant"]):
+        raise IdentificationFileError(
+            f"`structure`: n = {structure.n}, m = {structure.m}, constant = {structure.is_constant}; the identification "
+            f"in {path} has n = {saved['n']}, m = {saved['m']}, constant = {saved['constant']}")
+    stz = archive["standardisation"]
+    st = Standardisation(stz["mu"], stz["D"], stz["T"], stz["c"])
+    state = dict(archive["state_dict"])
+    covariance = torch.block_diag(*archive["covariance_blocks"])
+    state[_COVARIANCE] = covariance
+    likelihood = DenseNoiseGaussianLikelihood(covariance, learn_scale="likelihood.raw_covariance_scale" in state)
+    n = saved["n"]
+    base = None if archive["hamiltonian_kernel"] == "se" else ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=n)).double()
+    model = ExactPHSModel.from_payload(archive["payload"], StandardisedStructure(structure, st), likelihood=likelihood,
+                                       base_kernel=base)
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as err:
+        raise IdentificationFileError(f"`structure` does not have the form of the identified one in {path}: {err}") from None
+    estimate = DerivativeEstimate(**archive["estimate"])
+    ident = Identification(model.eval(), structure, st, estimate, list(archive["warnings"]), archive["seconds"],
+                           dict(archive["info"]))
+    if map_location is not None:
+        device = torch.device(map_location)
+        if device.type != "cpu":
+            ident = ident.to(device)
+    return ident
+
+
+def _diagonal_blocks(covariance: Tensor, lengths: list[int], n: int) -> list[Tensor]:
+    """The per-trajectory diagonal blocks of the point-major covariance ``(N n, N n)``, or the whole matrix when
+    it is not block diagonal (then one block)."""
+    edges = torch.tensor([0, *lengths]).cumsum(0) * n
+    blocks = [covariance[a:b, a:b].clone() for a, b in zip(edges[:-1].tolist(), edges[1:].tolist())]
+    if len(blocks) > 1 and not torch.equal(torch.block_diag(*blocks), covariance):
+        return [covariance.clone()]
+    return blocks
+
+
+def _kernel_kind(model: ExactPHSModel) -> str:
+    return "matern52" if any(isinstance(m, MaternKernel) for m in model.modules()) else "se"
+
+
+def _check_spec(spec: dict[str, Any], structure: PHSStructure) -> None:
+    try:
+        built = build_structure(spec)
+    except ConfigError as err:
+        raise ValueError(f"`structure_spec` is not a valid structure spec: {err}") from None
+    mine = {k.split(".")[-1]: tuple(v.shape) for k, v in structure.state_dict().items()}
+    theirs = {k.split(".")[-1]: tuple(v.shape) for k, v in built.state_dict().items()}
+    if (built.n, built.m) != (structure.n, structure.m) or mine != theirs:
+        raise ValueError("`structure_spec` does not describe the identified structure (different n, m or learnable entries)")
+
+
+def _cpu(value: Any) -> Any:
+    if isinstance(value, Tensor):
+        return value.detach().cpu().clone()
+    if isinstance(value, list):
+        return [_cpu(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _cpu(v) for k, v in value.items()}
+    return value
+
+
+def _plain(value: Any) -> Any:
+    """``value`` with only numbers, strings, bools, None, lists and dicts (what ``weights_only`` reads back)."""
+    if isinstance(value, (bool, int, float, str)) or value is None:
+        return value
+    if isinstance(value, Tensor):
+        return value.detach().cpu().clone()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    return repr(value)

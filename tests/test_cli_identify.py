@@ -1,0 +1,72 @@
+"""``phs-torch identify`` (the robust identification from a config) and ``rollout`` / ``simulate`` of its file:
+the magnet's damping learned from the shipped config, the file read back exactly, the commands' trajectories
+equal to the library's, and bad configs refused with one line naming the option."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from phs_torch.dynamics import RecordedInput
+from phs_torch.training import load_identification
+from cli_helpers import run_cli
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def identified(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("identify")
+    ident = run_cli(["identify", "--config", "magnet_identify", "--out", str(tmp / "magnet.pt"), "--num_threads", "1"])
+    return tmp, ident
+
+
+def test_identify_learns_the_magnet_damping_and_writes_its_file(identified):
+    tmp, ident = identified
+    summary = json.loads((tmp / "magnet.json").read_text())
+    r, se = summary["entries"]["R[2,2]"]["value"], summary["entries"]["R[2,2]"]["standard_error"]
+    assert r == pytest.approx(0.1, rel=0.05) and 0 < se < 0.01 and summary["warnings"] == []
+    loaded = load_identification(tmp / "magnet.pt")  # the structure from the saved spec
+    assert float(loaded.structure.dissipation()[1, 1].detach()) == r == float(ident.structure.dissipation()[1, 1].detach())
+    x = torch.tensor([[1.0, 0.5], [-2.0, 0.1]], dtype=torch.float64)
+    assert torch.equal(loaded.hamiltonian(x), ident.hamiltonian(x))
+
+
+def test_rollout_and_simulate_integrate_an_identification(identified):
+    tmp, _ = identified
+    ident = load_identification(tmp / "magnet.pt")
+    run_cli(["rollout", "--ckpt_path", str(tmp / "magnet.pt"), "--x0", "[-3, 0]", "--t_end", "10", "--dt", "0.1",
+             "--num_samples", "40", "--out", str(tmp / "r.npz"), "--plot", "false", "--progress", "false"])
+    out = np.load(tmp / "r.npz")
+    t = torch.as_tensor(out["t"])
+    mean = ident.rollout(torch.tensor([-3.0, 0.0], dtype=torch.float64), t, method="dopri5")
+    assert np.array_equal(out["mean"], mean.numpy()) and out["samples"].shape == (101, 40, 2)
+    assert "truth" in out and ((out["truth"] >= out["lower"]) & (out["truth"] <= out["upper"])).mean() > 0.8
+    tt = np.linspace(0.0, 8.0, 81)
+    np.savez(tmp / "signal.npz", t=tt, u=(0.1 * np.sin(tt))[:, None], x0=np.array([-3.0, 0.0]))
+    run_cli(["simulate", "--ckpt_path", str(tmp / "magnet.pt"), "--input", str(tmp / "signal.npz"), "--out",
+             str(tmp / "s.npz"), "--plot", "false", "--progress", "false"])
+    sim = np.load(tmp / "s.npz")
+    u = RecordedInput(torch.as_tensor(tt), torch.as_tensor(0.1 * np.sin(tt))[:, None])
+    expected = ident.rollout(torch.tensor([-3.0, 0.0], dtype=torch.float64), torch.as_tensor(tt), u, method="dopri5")
+    assert np.allclose(sim["mean"], expected.numpy(), rtol=0, atol=1e-10) and "truth" in sim
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--options", "{bogus: 1}"], "options: unknown identify() option(s) ['bogus']"),
+    (["--structure", "{n: 3, R: {diagonal: [0, 0, 1], learnable: true}}"], "structure.n: 3, but the states"),
+    (["--structure", "{n: 2, J: [[0, 1], [-1, 0]], R: {diagonal: [0, 1], learnable: true}}"], "structure.G: the structure has m = 0"),
+    (["--structure", "{n: 2, J: [[0, 1], [1, 0]]}"], "structure.J"),
+    (["--out", "x.ckpt"], "out: must end in .pt"),
+    (["--data.source", "nonesuch"], "data.source"),
+])
+def test_bad_identify_configs_give_one_line(args, message, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as info:
+        run_cli(["identify", "--config", "magnet_identify", *args])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and message in err and "Traceback" not in err, err
+    assert not list(tmp_path.iterdir())  # nothing written
