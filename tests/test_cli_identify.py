@@ -57,6 +57,7 @@ def test_rollout_and_simulate_integrate_an_identification(identified):
 
 @pytest.mark.parametrize("args, message", [
     (["--options", "{bogus: 1}"], "options: unknown identify() option(s) ['bogus']"),
+    (["--options", "{time_kernel: bogus}"], "options: `time_kernel` must be"),
     (["--structure", "{n: 3, R: {diagonal: [0, 0, 1], learnable: true}}"], "structure.n: 3, but the states"),
     (["--structure", "{n: 2, J: [[0, 1], [-1, 0]], R: {diagonal: [0, 1], learnable: true}}"], "structure.G: the structure has m = 0"),
     (["--structure", "{n: 2, J: [[0, 1], [1, 0]]}"], "structure.J"),
@@ -70,3 +71,13 @@ def test_bad_identify_configs_give_one_line(args, message, tmp_path, monkeypatch
     err = capsys.readouterr().err
     assert info.value.code == 2 and message in err and "Traceback" not in err, err
     assert not list(tmp_path.iterdir())  # nothing written
+
+
+def test_an_identification_without_sample_paths_says_so(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    run_cli(["identify", "--config", "magnet_identify", "--data.source_options", "{num_points: 101}",
+             "--options", "{hamiltonian_kernel: matern52, max_iter: 5}", "--out", "m.pt"])
+    with pytest.raises(SystemExit) as info:
+        run_cli(["rollout", "--ckpt_path", "m.pt", "--x0", "[-3, 0]", "--t_end", "2", "--num_samples", "4", "--out", "r.npz"])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and "num_samples: m.pt has a matern52 prior on H" in err and "Traceback" not in err, err

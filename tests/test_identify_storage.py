@@ -7,11 +7,13 @@ from __future__ import annotations
 
 import warnings
 
+import numpy as np
 import pytest
 import torch
 
 from phs_torch.bands import sample_identified
 from phs_torch.structure import DiagonalDissipation, PHSStructure
+from phs_torch.systems import magnet_data
 from phs_torch.training import (
     IdentificationFileError,
     identify,
@@ -107,3 +109,24 @@ def test_wrong_files_and_structures_are_refused(default_fit, tmp_path):
         load_identification(tmp_path / "missing.pt")
     with pytest.raises(ValueError, match="`structure_spec` does not describe"):
         save_identification(default_fit, tmp_path / "x.pt", structure_spec={"n": 2, "J": J2})
+
+
+def test_the_file_holds_the_fixed_values_too(tmp_path):
+    """The magnet (fixed J and G = (0, 1)^T, learned r): loaded into a structure whose fixed G differs, the
+    file's G wins, so the regression targets dx - G u and every prediction are the saved ones."""
+    data = magnet_data(num_points=201)
+    spec = {"n": 2, "J": np.array(J2), "R": {"diagonal": [0.0, 1.0], "learnable": [False, True]}, "G": [[0.0], [1.0]]}
+    magnet = PHSStructure(2, J=J2, R=DiagonalDissipation(2, [0.0, 1.0], learnable=[False, True]), G=[[0.0], [1.0]])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ident = identify(torch.as_tensor(data["t"]), torch.as_tensor(data["x"]), magnet, torch.as_tensor(data["u"]))
+    before = _predictions(ident)
+    path = save_identification(ident, tmp_path / "magnet.pt", structure_spec=spec)  # numpy in the spec: stored as lists
+    other = PHSStructure(2, J=J2, R=DiagonalDissipation(2, [0.0, 1.0], learnable=[False, True]), G=[[0.0], [3.0]])
+    loaded = load_identification(path, other)
+    probe = torch.zeros(1, 2, dtype=D64)
+    assert torch.equal(other.input_matrix(probe), magnet.input_matrix(probe))
+    _assert_same(before, _predictions(loaded))
+    _assert_same(before, _predictions(load_identification(path)))
+    with pytest.raises(ValueError, match="a different n, m, fixed value"):
+        save_identification(ident, tmp_path / "x.pt", structure_spec={**spec, "G": [[0.0], [3.0]]})

@@ -26,7 +26,8 @@ __all__ = ["sample_identified"]
 
 def sample_identified(ident: Identification, x0: Any, t: Any, u: InputSignal = None, *, num_samples: int = 64,
                       seed: int | None = 0, num_features: int = 2048, structure_posterior: str | None = "auto",
-                      rtol: float = 1e-5, atol: float = 1e-7, warn_energy: float | None = 1.1) -> Tensor:
+                      method: str = "dopri5", rtol: float = 1e-5, atol: float = 1e-7,
+                      warn_energy: float | None = 1.1) -> Tensor:
     """``num_samples`` posterior trajectories ``(T, S, [B,] n)`` from ``x0 ((B,) n)`` at times ``t (T,)`` under
     ``u`` (a signal of the data's time), in the data's units.
 
@@ -53,7 +54,8 @@ def sample_identified(ident: Identification, x0: Any, t: Any, u: InputSignal = N
     paths = sample_hamiltonians(model, num_samples, seed=seed, num_features=num_features,
                                 structure_posterior=posterior)
     x0, t = torch.as_tensor(x0, dtype=torch.float64), torch.as_tensor(t, dtype=torch.float64)
-    bands = sample_rollout(paths, st.states(x0), t / st.T, ident.model_input(u), energy=None, rtol=rtol, atol=atol)
+    bands = sample_rollout(paths, st.states(x0), t / st.T, ident.model_input(u), energy=None, method=method, rtol=rtol,
+                           atol=atol)
     samples = st.data_states(bands.trajectories[:, :, 0] if x0.dim() == 1 else bands.trajectories)  # (T, S, [B,] n)
     if warn_energy is not None:
         _warn_above_training_energy(ident, samples, t, float(warn_energy))

@@ -32,7 +32,7 @@ from ..bands import quantiles, sample_identified
 from ..errors import ConfigError
 from ..settings import NUM_THREADS_ENV, apply_thread_policy
 from ..structure import build_structure
-from ..systems import MEASURED, get_case
+from ..systems import CASES, MEASURED, get_case
 from ..training import (
     IDENTIFICATION_FORMAT,
     Identification,
@@ -119,7 +119,12 @@ def identify_from_config(structure: dict[str, Any], data: dict[str, Any], option
     began = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # identify's warnings are kept in ident.warnings and printed below
-        ident = identify(list(trajs.t), list(trajs.x), built, None if trajs.u is None else list(trajs.u), **kwargs)
+        try:
+            ident = identify(list(trajs.t), list(trajs.x), built, None if trajs.u is None else list(trajs.u), **kwargs)
+        except (TypeError, ValueError) as err:  # identify() checks its options before any work
+            if isinstance(err, ConfigError) or not any(f"`{name}`" in str(err) or name in str(err) for name in kwargs):
+                raise
+            raise ConfigError(f"options: {err}") from None
     out.parent.mkdir(parents=True, exist_ok=True)
     save_identification(ident, out, structure_spec=structure, source=data.get("source") if data.get("path") is None else None)
     report = _report(ident, source, time.perf_counter() - began)
@@ -159,17 +164,17 @@ def main(argv: list[str] | None = None) -> Identification:
 def is_identification_file(path: str | Path) -> bool:
     """Whether ``path`` is a file :func:`~phs_torch.training.save_identification` wrote (rather than a checkpoint)."""
     try:
-        return read_identification_file(path)["format"] == IDENTIFICATION_FORMAT
+        return read_identification_file(path, mmap=True)["format"] == IDENTIFICATION_FORMAT
     except ConfigError:
         return False
 
 
 def inspect_identification(path: str | Path) -> CheckpointInfo:
     """The facts ``rollout`` checks its options against, for an identification file."""
-    archive = read_identification_file(path)
+    archive = read_identification_file(path, mmap=True)
     saved, source = archive["structure"], archive.get("source")
     case = None
-    if source is not None and source not in MEASURED:
+    if source in CASES:  # data simulated from a known system: its true trajectories go in the plots and outputs
         candidate = get_case(source, "source (of the identification)")
         system = candidate.system()
         case = candidate if (system.n, system.structure.m) == (saved["n"], saved["m"]) else None
@@ -186,7 +191,14 @@ def rollout_identification(path: str | Path, x0: Any, t: Any, u: Any, *, num_sam
                            device: torch.device | str = "cpu") -> Integrated:
     """The posterior-mean trajectory of the identification in ``path`` and, with samples, the central ``level``
     band of :func:`~phs_torch.bands.sample_identified` (``structure_posterior``: auto, none or laplace); all in
-    the data's units, on ``device``. The solver's ``method`` applies to the mean model (the samples use dopri5)."""
+    the data's units, on ``device``; ``solver``: torchdiffeq's method and tolerances, for both."""
+    saved = read_identification_file(path, mmap=True)
+    if num_samples and saved["hamiltonian_kernel"] != "se":
+        raise ConfigError(f"num_samples: {path} has a {saved['hamiltonian_kernel']} prior on H, for which the library "
+                          "draws no sample paths; use --num_samples 0")
+    if structure_posterior == "laplace" and not saved["structure"]["constant"]:
+        raise ConfigError("structure_posterior: 'laplace' needs a constant structure; this identification's J/R depend "
+                          "on the state (use auto or none)")
     ident = load_identification(path, map_location=device)
     x0, t = torch.as_tensor(x0, dtype=torch.float64).to(device), torch.as_tensor(t, dtype=torch.float64).to(device)
     if u is not None and hasattr(u, "to"):  # a constant input or a RecordedInput
@@ -197,8 +209,12 @@ def rollout_identification(path: str | Path, x0: Any, t: Any, u: Any, *, num_sam
     options: dict[str, Any] = {"structure_posterior": {"none": None}.get(structure_posterior, structure_posterior)}
     if num_features is not None:
         options["num_features"] = num_features
-    options.update({k: solver[k] for k in ("rtol", "atol") if k in solver})
-    samples = sample_identified(ident, x0, t, u, num_samples=num_samples, seed=seed, **options)
-    p = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=samples.dtype)
+    options.update(solver)
+    try:
+        samples = sample_identified(ident, x0, t, u, num_samples=num_samples, seed=seed, **options)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"num_samples: sampled rollouts are not available for this identification ({err}); "
+                          "use --num_samples 0") from None
+    p = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=samples.dtype, device=samples.device)
     lower, upper = quantiles(samples, p, dim=1)
     return Integrated(t, mean, samples.mean(1), lower, upper, samples)

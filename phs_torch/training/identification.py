@@ -43,9 +43,13 @@ class Identification:
         return self._posterior
 
     def to(self, device: torch.device | str) -> Identification:
-        """This identification on ``device`` (the model moves in place; cached posteriors are dropped)."""
-        return Identification(self.model.to(device), self.structure, self.standardisation.to(device),
-                              self.estimate.to(device), list(self.warnings), self.seconds, dict(self.info))
+        """Move this identification to ``device`` in place (like ``nn.Module.to``) and return it; the cached
+        Laplace approximation is dropped."""
+        self.model.to(device)
+        self.standardisation = self.standardisation.to(device)
+        self.estimate = self.estimate.to(device)
+        self._posterior = None
+        return self
 
     def hamiltonian(self, x: Tensor) -> Tensor:
         """Posterior-mean H at ``x (M, n)`` in the data's units (up to an additive constant): ``(M,)``."""

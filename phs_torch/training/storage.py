@@ -22,6 +22,7 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from gpytorch.kernels import MaternKernel, ScaleKernel
 from torch import Tensor
@@ -58,7 +59,9 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
         raise TypeError(f"`ident` must be an Identification (from phs_torch.training.identify); got {type(ident).__name__}")
     model = ident.model
     if structure_spec is not None:
+        structure_spec = _plain(structure_spec, lists=True)
         _check_spec(structure_spec, model.structure.original)
+    prefix = next(name for name, module in model.named_modules() if module is model.structure.original)
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
     covariance = state.pop(_COVARIANCE)
     lengths = ident.estimate.lengths
@@ -72,10 +75,10 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
         "standardisation": {"mu": ident.standardisation.mu.cpu(), "D": ident.standardisation.D.cpu(),
                             "T": float(ident.standardisation.T), "c": float(ident.standardisation.c)},
         "estimate": {f.name: _cpu(getattr(ident.estimate, f.name)) for f in fields(DerivativeEstimate)},
-        "structure_spec": None if structure_spec is None else dict(structure_spec),
-        "structure": {"n": model.n, "m": model.structure.m, "constant": model.structure.is_constant},
-        "source": source,
-        "warnings": list(ident.warnings),
+        "structure_spec": structure_spec,
+        "structure": {"n": model.n, "m": model.structure.m, "constant": model.structure.is_constant, "prefix": prefix},
+        "source": None if source is None else str(source),
+        "warnings": [str(w) for w in ident.warnings],
         "seconds": float(ident.seconds),
         "info": _plain(ident.info),
     }
@@ -84,21 +87,30 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
     return path
 
 
-def read_identification_file(path: str | Path) -> dict[str, Any]:
-    """The archive of an identification file, checked to be one (no model is built)."""
+_KEYS = ("payload", "state_dict", "covariance_blocks", "hamiltonian_kernel", "standardisation", "estimate",
+         "structure_spec", "structure", "warnings", "seconds", "info")
+
+
+def read_identification_file(path: str | Path, *, mmap: bool = False) -> dict[str, Any]:
+    """The archive of an identification file, checked to be one (no model is built). ``mmap``: the tensors stay
+    in the file and are read when used (a cheap look at the small entries; the file must not change meanwhile)."""
     path = Path(path)
     if not path.is_file():
         raise IdentificationFileError(f"identification file not found: {path}")
     if not zipfile.is_zipfile(path):
         raise IdentificationFileError(f"{path} is not an identification file (not a torch.save archive)")
     try:
-        archive = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # noqa: BLE001  (a damaged archive: say which file)
-        raise IdentificationFileError(f"{path} could not be read as an identification file: {err}") from None
+        archive = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+    except Exception as err:  # noqa: BLE001  (a damaged archive, or objects weights_only refuses: say which file)
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise IdentificationFileError(f"{path} is not an identification file, or a damaged one: {first}") from None
     if not isinstance(archive, dict) or archive.get("format") != IDENTIFICATION_FORMAT:
         found = archive.get("format") if isinstance(archive, dict) else type(archive).__name__
         raise IdentificationFileError(f"{path} is not an identification file of format {IDENTIFICATION_FORMAT!r} "
                                       f"(found {found!r}; a Lightning checkpoint is read by load_phs_checkpoint)")
+    missing = [k for k in _KEYS if k not in archive]
+    if missing:
+        raise IdentificationFileError(f"{path} is a damaged identification file: it lacks {missing}")
     return archive
 
 
@@ -107,10 +119,17 @@ def load_identification(path: str | Path, structure: PHSStructure | None = None,
     """The :class:`~phs_torch.training.Identification` saved in ``path``.
 
     Args:
-        structure: a new structure of the same form as the saved one (its values are overwritten by the file's);
-            None: built from the spec saved with the file (an error if there is none).
+        structure: a new structure of the same form as the saved one: its values, fixed and learned, are
+            overwritten by the file's (so do not pass one a live model uses); None: built from the spec saved
+            with the file (an error if there is none).
         map_location: the device to load onto (default: CPU).
     """
+    device = None
+    if map_location is not None:
+        try:
+            device = torch.device(map_location)
+        except (RuntimeError, TypeError) as err:
+            raise ValueError(f"`map_location` must name a torch device (e.g. 'cpu', 'cuda:0'); got {map_location!r}") from err
     archive = read_identification_file(path)
     saved = archive["structure"]
     if structure is None:
@@ -127,6 +146,12 @@ def load_identification(path: str | Path, structure: PHSStructure | None = None,
     stz = archive["standardisation"]
     st = Standardisation(stz["mu"], stz["D"], stz["T"], stz["c"])
     state = dict(archive["state_dict"])
+    prefix = saved["prefix"] + "."
+    own = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+    try:  # first: the model's targets dx - G u are computed from the structure's (fixed) values when it is built
+        structure.load_state_dict(own, strict=True)
+    except RuntimeError as err:
+        raise IdentificationFileError(f"`structure` does not have the form of the identified one in {path}: {err}") from None
     covariance = torch.block_diag(*archive["covariance_blocks"])
     state[_COVARIANCE] = covariance
     likelihood = DenseNoiseGaussianLikelihood(covariance, learn_scale="likelihood.raw_covariance_scale" in state)
@@ -141,10 +166,8 @@ def load_identification(path: str | Path, structure: PHSStructure | None = None,
     estimate = DerivativeEstimate(**archive["estimate"])
     ident = Identification(model.eval(), structure, st, estimate, list(archive["warnings"]), archive["seconds"],
                            dict(archive["info"]))
-    if map_location is not None:
-        device = torch.device(map_location)
-        if device.type != "cpu":
-            ident = ident.to(device)
+    if device is not None and device.type != "cpu":
+        ident.to(device)
     return ident
 
 
@@ -152,6 +175,8 @@ def _diagonal_blocks(covariance: Tensor, lengths: list[int], n: int) -> list[Ten
     """The per-trajectory diagonal blocks of the point-major covariance ``(N n, N n)``, or the whole matrix when
     it is not block diagonal (then one block)."""
     edges = torch.tensor([0, *lengths]).cumsum(0) * n
+    if int(edges[-1]) != covariance.shape[0]:
+        return [covariance.clone()]
     blocks = [covariance[a:b, a:b].clone() for a, b in zip(edges[:-1].tolist(), edges[1:].tolist())]
     if len(blocks) > 1 and not torch.equal(torch.block_diag(*blocks), covariance):
         return [covariance.clone()]
@@ -167,10 +192,13 @@ def _check_spec(spec: dict[str, Any], structure: PHSStructure) -> None:
         built = build_structure(spec)
     except ConfigError as err:
         raise ValueError(f"`structure_spec` is not a valid structure spec: {err}") from None
-    mine = {k.split(".")[-1]: tuple(v.shape) for k, v in structure.state_dict().items()}
-    theirs = {k.split(".")[-1]: tuple(v.shape) for k, v in built.state_dict().items()}
-    if (built.n, built.m) != (structure.n, structure.m) or mine != theirs:
-        raise ValueError("`structure_spec` does not describe the identified structure (different n, m or learnable entries)")
+    mine, theirs = structure.state_dict(), built.state_dict()
+    learned = {name for name, _ in structure.named_parameters()}
+    same = (built.n, built.m) == (structure.n, structure.m) and mine.keys() == theirs.keys() and all(
+        mine[k].shape == theirs[k].shape and (k in learned or torch.equal(mine[k], theirs[k].to(mine[k]))) for k in mine)
+    if not same:
+        raise ValueError("`structure_spec` does not describe the identified structure (a different n, m, fixed value "
+                         "or set of learnable entries)")
 
 
 def _cpu(value: Any) -> Any:
@@ -183,14 +211,20 @@ def _cpu(value: Any) -> Any:
     return value
 
 
-def _plain(value: Any) -> Any:
-    """``value`` with only numbers, strings, bools, None, lists and dicts (what ``weights_only`` reads back)."""
-    if isinstance(value, (bool, int, float, str)) or value is None:
+def _plain(value: Any, lists: bool = False) -> Any:
+    """``value`` with only numbers, strings, bools, None, lists, dicts and tensors (what ``weights_only`` reads
+    back; numpy scalars and arrays become numbers and lists; ``lists``: tensors too)."""
+    if type(value) in (bool, int, float, str) or value is None:
         return value
+    if isinstance(value, (np.generic, np.ndarray)):
+        return value.tolist()
     if isinstance(value, Tensor):
-        return value.detach().cpu().clone()
+        return value.detach().cpu().tolist() if lists else value.detach().cpu().clone()
+    for kind in (bool, int, float, str):  # subclasses (an IntEnum, say) as the plain type
+        if isinstance(value, kind):
+            return kind(value)
     if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
+        return [_plain(v, lists) for v in value]
     if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
+        return {str(k): _plain(v, lists) for k, v in value.items()}
     return repr(value)
