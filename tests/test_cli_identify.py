@@ -12,7 +12,8 @@ import torch
 
 from phs_torch.dynamics import RecordedInput
 from phs_torch.training import load_identification
-from cli_helpers import run_cli
+from phs_torch.trajectories import write_trajectory_file
+from cli_helpers import pendulum_arrays, run_cli
 
 torch.set_num_threads(1)
 
@@ -81,3 +82,15 @@ def test_an_identification_without_sample_paths_says_so(tmp_path, monkeypatch, c
         run_cli(["rollout", "--ckpt_path", "m.pt", "--x0", "[-3, 0]", "--t_end", "2", "--num_samples", "4", "--out", "r.npz"])
     err = capsys.readouterr().err
     assert info.value.code == 2 and "num_samples: m.pt has a matern52 prior on H" in err and "Traceback" not in err, err
+
+
+def test_identify_a_users_own_file(tmp_path, monkeypatch):
+    """Two trajectories of a damped, driven pendulum (a system the library does not know) from an .npz."""
+    monkeypatch.chdir(tmp_path)
+    write_trajectory_file(tmp_path / "pendulum.npz", pendulum_arrays())
+    spec = "{n: 2, J: [[0, 1], [-1, 0]], R: {diagonal: [0, 1.0], learnable: [false, true]}, G: [[0], [1]]}"
+    run_cli(["identify", "--structure", spec, "--data.path", "pendulum.npz", "--out", "pendulum.pt"])
+    summary = json.loads((tmp_path / "pendulum.json").read_text())
+    r, se = summary["entries"]["R[2,2]"]["value"], summary["entries"]["R[2,2]"]["standard_error"]
+    assert abs(r - 0.3) < max(3 * se, 0.03) and summary["source"] == "pendulum.npz"
+    assert load_identification("pendulum.pt").estimate.num_trajectories == 2
