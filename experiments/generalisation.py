@@ -40,7 +40,8 @@ Recipes:
   library draws no Matern sample paths, :mod:`matern_features`).
 
 For ``identify``'s recipes the tables also count the tests on which ``sample_identified`` warned that the band
-rises above the training data's energies.
+rises above the training data's energies, and apply the coverage criterion to the tests without that warning
+(each test's coverages are saved, ``coverage_tests_inside`` / ``_outside``).
 
     python experiments/generalisation.py --recipes previous --seeds 0 1 2 3 4 --plain --json out.json
     python experiments/generalisation.py --systems pendulum rlc --seeds 0 --samples 32
@@ -404,6 +405,7 @@ def evaluate(case: Case, fitted: Fitted, samples: int, seed: int, cache: dict) -
                     inside = (truth >= lo) & (truth <= hi)  # (L, T, n)
                     for i, lv in enumerate(LEVELS):
                         cover[lv].append(float(inside[i].to(D64).mean()))
+                    out.setdefault(f"coverage_tests_{where}", []).append([float(inside[i].to(D64).mean()) for i in range(len(LEVELS))])
                     width.append(float(((hi[-1] - lo[-1]) / scale).mean()))
                 except Exception as err:  # noqa: BLE001  (e.g. a sample whose trajectory diverges): scored as no coverage
                     out.setdefault("errors", []).append(f"sampling {where} {b}: {err!r}")
@@ -499,6 +501,50 @@ def summarise(results: dict, recipes: list[str]) -> None:
             ok, levels = coverage_criteria(rows, where)
             print(f"{rec:<22} {where:<8} mean {100 * _mean(means):5.1f}  ok {sum(ok)}/{len(rows)}, also 50/80/90 % "
                   f"within 7 points: {sum(levels)}/{len(rows)}")
+
+
+def unflagged(runs: list[dict], where: str) -> tuple[int, int, list[float] | None, list[float]]:
+    """The tests on which ``sample_identified`` did not warn that the band leaves the training energies: their
+    number, the number of tests, the mean coverage per level over them (None without any), and per seed with
+    any the mean 95 % coverage over them (runs saved before per-test coverages were kept: (0, 0, None, []))."""
+    kept, total, seeds = [], 0, []
+    for r in runs:
+        flags, covs = r.get(f"energy_warnings_{where}"), r.get(f"coverage_tests_{where}")
+        if not flags or not covs or len(flags) != len(covs):
+            return 0, 0, None, []
+        mine = [c for flagged, c in zip(flags, covs) if not flagged]
+        total += len(flags)
+        kept += mine
+        if mine:
+            seeds.append(_mean([c[-1] for c in mine]))
+    mean = [_mean([c[i] for c in kept]) for i in range(len(LEVELS))] if kept else None
+    return len(kept), total, mean, seeds
+
+
+def summarise_unflagged(results: dict, recipes: list[str]) -> None:
+    """The coverage criterion restricted to the tests without the energy warning (per system: mean 95 % coverage
+    in [90, 98] %, no seed's mean below 80 %; in brackets also 50 / 80 / 90 % within 7 points)."""
+    for rec in recipes:
+        lines = []
+        for where in ("inside", "outside"):
+            ok = levels = systems = 0
+            for name in results:
+                runs = results[name].get(rec, [])
+                k, total, mean, seeds = unflagged(runs, where)
+                if mean is None:
+                    continue
+                systems += 1
+                good = 0.9 <= mean[-1] <= 0.98 and min(seeds) >= 0.8
+                ok += good
+                levels += good and all(abs(m - lv) <= 0.07 for m, lv in zip(mean[:-1], LEVELS[:-1]))
+                lines.append(f"{name:<12} {where:<8} {k:3d}/{total:<3d} tests unflagged  cov "
+                             + "/".join(f"{100 * m:4.0f}" for m in mean) + f" (min seed {100 * min(seeds):3.0f})"
+                             + ("  ok" if good else ""))
+            if systems:
+                lines.append(f"{'':<12} {where:<8} ok {ok}/{systems} systems with unflagged tests ({levels} at all levels)")
+        if lines:
+            print(f"\n=== {rec}: coverage over the tests without the energy warning")
+            print("\n".join(lines))
 
 
 def markdown(results: dict, recipes: list[str]) -> None:
@@ -607,6 +653,7 @@ def main() -> None:
             markdown(results, order + [r for r in recipes if r not in order])
             return
         summarise(results, recipes)
+        summarise_unflagged(results, recipes)
         print(f"\ntotal time: {time.perf_counter() - start_all:.1f} s")
         return
     for rec in args.recipes:
@@ -640,6 +687,7 @@ def main() -> None:
         if args.json:
             args.json.write_text(json.dumps(results, indent=1))
     summarise(results, recipes)
+    summarise_unflagged(results, recipes)
     print(f"\ntotal time: {time.perf_counter() - start_all:.1f} s ({fits} fits, {len(args.systems)} systems, "
           f"{len(args.seeds)} seeds, {args.threads} thread{'s' if args.threads > 1 else ''})")
 

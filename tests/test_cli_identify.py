@@ -94,3 +94,19 @@ def test_identify_a_users_own_file(tmp_path, monkeypatch):
     r, se = summary["entries"]["R[2,2]"]["value"], summary["entries"]["R[2,2]"]["standard_error"]
     assert abs(r - 0.3) < max(3 * se, 0.03) and summary["source"] == "pendulum.npz"
     assert load_identification("pendulum.pt").estimate.num_trajectories == 2
+
+
+def test_the_summary_keeps_the_entries_when_their_standard_errors_fail(identified, monkeypatch):
+    from phs_torch.cli.identify import _lines, _report
+    from phs_torch.training import Identification
+
+    ident = load_identification(identified[0] / "magnet.pt")
+    r = float(ident.structure.dissipation()[1, 1].detach())
+
+    def fail(self):
+        raise ValueError("the Hessian is not positive definite")
+
+    monkeypatch.setattr(Identification, "entry_standard_errors", fail)
+    report = _report(ident, "magnet", 1.0)
+    assert report["entries"] == {"R[2,2]": {"value": r, "standard_error": None}}
+    assert report["warnings"][-1].startswith("no standard errors: the Hessian") and f"R[2,2] = {r:.6g}" in _lines(report)[1]

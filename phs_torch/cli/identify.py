@@ -31,7 +31,7 @@ from jsonargparse import ActionConfigFile, ArgumentParser
 from ..bands import quantiles, sample_identified
 from ..errors import ConfigError
 from ..settings import NUM_THREADS_ENV, apply_thread_policy
-from ..structure import build_structure
+from ..structure import build_structure, entry_labels
 from ..systems import CASES, MEASURED, get_case
 from ..training import (
     IDENTIFICATION_FORMAT,
@@ -40,6 +40,7 @@ from ..training import (
     load_identification,
     read_identification_file,
     save_identification,
+    structure_parameters,
 )
 from ..trajectories import read_trajectory_file, trajectory_set
 from .configs import resolve_config_arguments
@@ -122,7 +123,7 @@ def identify_from_config(structure: dict[str, Any], data: dict[str, Any], option
         try:
             ident = identify(list(trajs.t), list(trajs.x), built, None if trajs.u is None else list(trajs.u), **kwargs)
         except (TypeError, ValueError) as err:  # identify() checks its options before any work
-            if isinstance(err, ConfigError) or not any(f"`{name}`" in str(err) or name in str(err) for name in kwargs):
+            if isinstance(err, ConfigError) or not any(name in str(err) for name in kwargs):
                 raise
             raise ConfigError(f"options: {err}") from None
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -137,14 +138,25 @@ def identify_from_config(structure: dict[str, Any], data: dict[str, Any], option
 
 
 def _report(ident: Identification, source: str, seconds: float) -> dict[str, Any]:
-    entries = {name: {"value": v, "standard_error": se} for name, (v, se) in ident.entry_standard_errors().items()}
-    return {"source": source, "entries": entries, "warnings": list(ident.warnings), "seconds": seconds,
+    warned = list(ident.warnings)
+    try:
+        entries = {name: {"value": v, "standard_error": se} for name, (v, se) in ident.entry_standard_errors().items()}
+    except ValueError as err:  # a Hessian that is not positive definite: the fit stands, its standard errors do not
+        labels = entry_labels(ident.structure)
+        entries = {}
+        for name, p, constraint in structure_parameters(ident.structure):
+            values = (p if constraint is None else constraint.transform(p)).detach().reshape(-1).tolist()
+            for i, v in enumerate(values):
+                entries[labels.get(name, [f"{name}[{j}]" for j in range(len(values))])[i]] = {"value": v, "standard_error": None}
+        warned.append(f"no standard errors: {err}")
+    return {"source": source, "entries": entries, "warnings": warned, "seconds": seconds,
             "evaluations": ident.info.get("evaluations"), "loss": ident.info.get("loss")}
 
 
 def _lines(report: dict[str, Any]) -> list[str]:
     lines = [f"learned entries ({report['seconds']:.1f} s, {report['evaluations']} marginal-likelihood evaluations):"]
-    lines += [f"  {name} = {e['value']:.6g} +- {e['standard_error']:.2g}" for name, e in report["entries"].items()] or ["  (none)"]
+    lines += [f"  {name} = {e['value']:.6g}" + ("" if e["standard_error"] is None else f" +- {e['standard_error']:.2g}")
+              for name, e in report["entries"].items()] or ["  (none)"]
     lines += [f"warning: {w}" for w in report["warnings"]]
     return lines
 
