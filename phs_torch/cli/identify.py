@@ -109,7 +109,9 @@ def identify_from_config(structure: dict[str, Any], data: dict[str, Any], option
     built = build_structure(structure)  # spec errors name their field
     trajs, source = _trajectories(data.get("path"), data.get("source"), dict(data.get("source_options") or {}))
     if trajs.n != built.n:
-        raise ConfigError(f"structure.n: {built.n}, but the states of {trajs.source} have {trajs.n} components")
+        hint = ("; positions without velocities (second-order data) go through phs-torch fit with data.order: 2"
+                if 2 * trajs.n == built.n else "")
+        raise ConfigError(f"structure.n: {built.n}, but the states of {trajs.source} have {trajs.n} components{hint}")
     if trajs.m != built.m:
         raise ConfigError(f"structure.G: the structure has m = {built.m} input(s); {trajs.source} has {trajs.m} input column(s) u")
     if trajs.dx is not None:
