@@ -110,3 +110,21 @@ def test_the_summary_keeps_the_entries_when_their_standard_errors_fail(identifie
     report = _report(ident, "magnet", 1.0)
     assert report["entries"] == {"R[2,2]": {"value": r, "standard_error": None}}
     assert report["warnings"][-1].startswith("no standard errors: the Hessian") and f"R[2,2] = {r:.6g}" in _lines(report)[1]
+
+
+def test_identify_uses_the_measured_derivatives_of_a_file(tmp_path, monkeypatch, capsys):
+    """The pendulum file with exact derivatives at its (noisy) states: the damping comes out to 1 %."""
+    monkeypatch.chdir(tmp_path)
+    arrays = pendulum_arrays()
+    q, p, u = arrays["x"][:, 0], arrays["x"][:, 1], arrays["u"][:, 0]
+    arrays["dx"] = np.stack([p, -9.81 * np.sin(q) - 0.3 * p + u], 1)
+    write_trajectory_file(tmp_path / "measured.npz", arrays)
+    spec = "{n: 2, J: [[0, 1], [-1, 0]], R: {diagonal: [0, 1.0], learnable: [false, true]}, G: [[0], [1]]}"
+    run_cli(["identify", "--structure", spec, "--data.path", "measured.npz", "--out", "m.pt"])
+    assert "using the measured derivatives dx (exact: no dx_var)" in capsys.readouterr().out
+    r = json.loads((tmp_path / "m.json").read_text())["entries"]["R[2,2]"]["value"]
+    assert r == pytest.approx(0.3, rel=0.01)
+    assert load_identification("m.pt").estimate.hyperparameters == [{}, {}]  # no time-GP
+    run_cli(["identify", "--structure", spec, "--data.path", "measured.npz", "--data.derivatives", "estimate",
+             "--out", "e.pt"])
+    assert all(load_identification("e.pt").estimate.hyperparameters)  # the time-GP's

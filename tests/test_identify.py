@@ -285,6 +285,27 @@ def test_identify_is_unit_invariant(identified, a, s):
     assert torch.allclose(scaled.rollout(x0 * a, tt * s) / a, ident.rollout(x0, tt), atol=1e-6)
 
 
+def test_identify_takes_measured_derivatives():
+    """Measured (noisy) derivatives and states of the damped pendulum: no time-GP; the noise is their variances."""
+    f, t, x, _ = _pendulum(0.0, 0)
+    gen = torch.Generator().manual_seed(5)
+    dx = f(t, x)
+    sd = 0.02 * dx.std(0)
+    dx_noisy = dx + sd * torch.randn(dx.shape, generator=gen, dtype=D64)
+    x_noisy = x + 0.002 * x.std(0) * torch.randn(x.shape, generator=gen, dtype=D64)
+    s = PHSStructure(2, J=J2, R=DiagonalDissipation(2, learnable=[False, True]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ident = identify(t, x_noisy, s, dx=dx_noisy, dx_var=sd.square().expand_as(x).clone())
+    assert float(s.dissipation()[1, 1]) == pytest.approx(0.2, rel=0.03)
+    assert ident.estimate.hyperparameters == [{}] and torch.equal(ident.estimate.dx, dx_noisy)
+    fixed = ident.model.likelihood.fixed_covariance.diagonal().reshape(-1, 2)  # the variances, standardised
+    assert torch.allclose(fixed, (sd * ident.standardisation.T / ident.standardisation.D).square().expand_as(fixed))
+    q = torch.tensor([[0.5, 0.3], [1.0, -0.5], [-1.2, 0.8]], dtype=D64)
+    H, truth = ident.hamiltonian(q), q[:, 1] ** 2 / 2 + 2 * (1 - torch.cos(q[:, 0]))
+    assert torch.allclose(H - H[0], truth - truth[0], atol=0.03)
+
+
 def test_identify_refuses_missing_inputs():
     s = PHSStructure(2, J=J2, G=[[0.0], [1.0]])
     with pytest.raises(ValueError, match="`u`: the structure has m = 1"):

@@ -1,7 +1,8 @@
 """``phs-torch identify``: :func:`phs_torch.training.identify` (the robust identification) from a YAML config.
 
-Reads trajectories from a file (``.npz``/``.csv``, the layout of ``phs-torch fit``'s ``data.path``) or
-simulates a known system's data set, identifies H and the learnable J/R/G entries of the config's structure,
+Reads trajectories from a file (``.npz``/``.csv``, the layout of ``phs-torch fit``'s ``data.path``; measured
+derivatives ``dx``, ``dx_var`` are used when the file has them, ``--data.derivatives``) or simulates a known
+system's data set, identifies H and the learnable J/R/G entries of the config's structure,
 prints the entries with their standard errors and every warning, and writes
 
 * the identification file (``--out``, ``.pt``; :func:`phs_torch.training.load_identification` reads it back
@@ -23,7 +24,7 @@ import json
 import time
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from jsonargparse import ActionConfigFile, ArgumentParser
@@ -51,7 +52,8 @@ __all__ = ["IDENTIFY_OPTIONS", "identify_from_config", "inspect_identification",
 
 #: identify()'s keyword arguments a config may set (``options:``), with their defaults
 IDENTIFY_OPTIONS: dict[str, Any] = {
-    name: p.default for name, p in inspect.signature(identify).parameters.items() if p.kind is inspect.Parameter.KEYWORD_ONLY
+    name: p.default for name, p in inspect.signature(identify).parameters.items()
+    if p.kind is inspect.Parameter.KEYWORD_ONLY and name not in ("dx", "dx_var")  # (those come with the data)
 }
 
 
@@ -67,6 +69,9 @@ def build_parser() -> ArgumentParser:
     parser.add_argument("--data.source", type=str | None, default=None,
                         help="a known system whose data set is simulated when there is no data.path (e.g. magnet)")
     parser.add_argument("--data.source_options", type=dict, default={}, help="options of the simulated data set (e.g. seed)")
+    parser.add_argument("--data.derivatives", type=Literal["auto", "estimate", "measured"], default="auto",
+                        help="auto: the file's measured dx (and dx_var) when it has them, else estimated by the time-GP; "
+                             "estimate; measured")
     parser.add_argument("--options", type=dict, default={},
                         help=f"identify()'s keyword arguments, e.g. {{time_kernel: matern72}}: {', '.join(IDENTIFY_OPTIONS)}")
     parser.add_argument("--out", type=str, default="identification.pt", help="the identification file (.pt)")
@@ -114,8 +119,15 @@ def identify_from_config(structure: dict[str, Any], data: dict[str, Any], option
         raise ConfigError(f"structure.n: {built.n}, but the states of {trajs.source} have {trajs.n} components{hint}")
     if trajs.m != built.m:
         raise ConfigError(f"structure.G: the structure has m = {built.m} input(s); {trajs.source} has {trajs.m} input column(s) u")
-    if trajs.dx is not None:
-        print("[phs_torch] the data hold measured derivatives dx; identify estimates them from the states (dx unused)")
+    mode = data.get("derivatives") or "auto"
+    if mode not in ("auto", "estimate", "measured"):
+        raise ConfigError(f"data.derivatives: must be 'auto', 'estimate' or 'measured'; got {mode!r}")
+    if mode == "measured" and trajs.dx is None:
+        raise ConfigError(f"data.derivatives: 'measured' but {trajs.source} has no `dx`")
+    if trajs.dx is not None and mode != "estimate":
+        kwargs.update(dx=list(trajs.dx), dx_var=None if trajs.dx_var is None else list(trajs.dx_var))
+        print("[phs_torch] using the measured derivatives dx" + (" and their variances dx_var" if trajs.dx_var else
+                                                                  " (exact: no dx_var)"), flush=True)
     count = f"{len(trajs.t)} trajector{'y' if len(trajs.t) == 1 else 'ies'}"
     print(f"[phs_torch] identifying from {trajs.source}: {count}, "
           f"{trajs.num_points} points, n = {built.n}, m = {built.m}", flush=True)

@@ -35,6 +35,7 @@ from ..derivatives import (
     DerivativeEstimate,
     estimate_derivatives,
     estimate_derivatives_matern,
+    measured_derivatives,
     se_joint,
 )
 from ..kernels import RadialKind
@@ -69,7 +70,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
              time_kernel: TimeKernel = "matern52", noise: NoiseModel = "errors_in_variables", start: Literal["prefit", "given"] = "prefit",
              iterate: bool = True, basis_degree: int | None = None, basis_variance: float = 1e4,
              learn_basis_variance: bool = False, noise_scale: Literal["fixed", "learned"] = "fixed",
-             hamiltonian_kernel: RadialKind = "se") -> Identification:
+             hamiltonian_kernel: RadialKind = "se", dx: Any = None, dx_var: Any = None) -> Identification:
     """Identify H and the learnable entries of ``structure`` from trajectories (see the module doc).
 
     Args:
@@ -82,6 +83,10 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         max_iter, tolerance: L-BFGS budget and stopping tolerance of each fit.
         warn_rel_std: warn about entries whose pre-fit relative standard error exceeds this.
         disagreement: warn when the GP fit and the pre-fit of an entry differ by more than this factor.
+        dx, dx_var: measured derivatives (like ``x``; ``G(x) u`` not subtracted) and their variances (None: exact,
+            a scalar, or like ``x``), instead of the time-GP's (:func:`~phs_torch.derivatives.measured_derivatives`).
+            The states then enter as measured, and the noise is the variances (diagonal) plus the learned i.i.d.
+            part: ``time_kernel``, ``noise`` and ``iterate`` do not apply.
 
     The levers of the recipe (each measured on the generalisation suite, which chose the defaults; README):
         time_kernel: ``"matern52"`` (default), ``"matern72"`` (smoother: derivative variances less
@@ -130,7 +135,9 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
     info: dict[str, Any] = {}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if time_kernel in ("matern52", "matern72"):
+        if dx is not None:
+            estimate, joint, noise = measured_derivatives(t, x, dx, dx_var), None, "diagonal"
+        elif time_kernel in ("matern52", "matern72"):
             estimate, joint = estimate_derivatives_matern(t, x, kind=time_kernel)
         elif time_kernel == "se":
             estimate = estimate_derivatives(t, x)
@@ -138,14 +145,14 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         st = standardisation_from_data(estimate.x_smooth, estimate.dx, structure)
         X, DX = st.states(estimate.x_smooth), st.derivatives(estimate.dx)
         var = estimate.dx_var * st.derivative_scale().square()
-        joint_std = joint.scaled(st.D, st.D / st.T)
+        joint_std = None if joint is None else joint.scaled(st.D, st.D / st.T)
         info["t_derivatives"] = time.perf_counter() - began
         standardised = StandardisedStructure(structure, st)
         with torch.no_grad():
             Y = standardised.drift_targets(X, DX, U)
         given = {name: p.detach().clone() for name, p, _ in structure_parameters(structure)}
-        prefit = prefit_structure(standardised, X, Y, weights=1.0 / var.clamp_min(1e-12 * float(var.mean())),
-                                  degree=degree, warn_rel_std=warn_rel_std)
+        weights = 1.0 / var.clamp_min(1e-12 * float(var.mean())) if bool((var > 0).any()) else torch.ones_like(var)
+        prefit = prefit_structure(standardised, X, Y, weights=weights, degree=degree, warn_rel_std=warn_rel_std)
         if start == "given":
             with torch.no_grad():
                 for name, p, _ in structure_parameters(structure):
@@ -166,8 +173,9 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             model = ExactPHSModel(X[sel], DX[sel], StandardisedStructure(structure, st), None if U is None else U[sel],
                                   likelihood=DenseNoiseGaussianLikelihood(Sigma, learn_scale=noise_scale == "learned"),
                                   base_kernel=_base_kernel(hamiltonian_kernel, X.shape[1], X))
-            with torch.no_grad():
-                model.likelihood.noise = 1e-2 * Sigma.diagonal().mean()
+            with torch.no_grad():  # (exact measured derivatives: 1 % of the standardised derivatives' variance)
+                level = Sigma.diagonal().mean()  # (a float64 tensor: a Python float would pass through float32)
+                model.likelihood.noise = 1e-2 * (level if level > 0 else torch.ones_like(level))
             return model
 
         prior = None
@@ -182,7 +190,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         evaluations += fit_exact(first, max_iter=max_iter, tolerance=tolerance, check_bounds=False, start="given",
                                  objective=objective).evaluations
         state = {k: v for k, v in first.state_dict().items() if "fixed_covariance" not in k}
-        if iterate:
+        if iterate and noise == "errors_in_variables":  # (the other noise models use no Jacobian)
             if prior is not None:
                 condition_on_basis(first, prior)
             jacobian = field_jacobian(first.drift, X)
