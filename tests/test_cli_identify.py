@@ -40,20 +40,28 @@ def test_rollout_and_simulate_integrate_an_identification(identified):
     tmp, _ = identified
     ident = load_identification(tmp / "magnet.pt")
     run_cli(["rollout", "--ckpt_path", str(tmp / "magnet.pt"), "--x0", "[-3, 0]", "--t_end", "10", "--dt", "0.1",
-             "--num_samples", "40", "--out", str(tmp / "r.npz"), "--plot", "false", "--progress", "false"])
+             "--num_samples", "40", "--out", str(tmp / "r.npz"), "--plot", "false", "--progress", "false",
+             "--rtol", "1e-10", "--atol", "1e-12"])
     out = np.load(tmp / "r.npz")
     t = torch.as_tensor(out["t"])
-    mean = ident.rollout(torch.tensor([-3.0, 0.0], dtype=torch.float64), t, method="dopri5")
-    assert np.array_equal(out["mean"], mean.numpy()) and out["samples"].shape == (101, 40, 2)
+    mean = ident.rollout(torch.tensor([-3.0, 0.0], dtype=torch.float64), t, method="dopri5", rtol=1e-10, atol=1e-12)
+    assert np.allclose(out["mean"], mean.numpy(), rtol=0, atol=1e-7) and out["samples"].shape == (101, 40, 2)
     assert "truth" in out and ((out["truth"] >= out["lower"]) & (out["truth"] <= out["upper"])).mean() > 0.8
     tt = np.linspace(0.0, 8.0, 81)
     np.savez(tmp / "signal.npz", t=tt, u=(0.1 * np.sin(tt))[:, None], x0=np.array([-3.0, 0.0]))
     run_cli(["simulate", "--ckpt_path", str(tmp / "magnet.pt"), "--input", str(tmp / "signal.npz"), "--out",
-             str(tmp / "s.npz"), "--plot", "false", "--progress", "false"])
+             str(tmp / "s.npz"), "--plot", "false", "--progress", "false", "--rtol", "1e-10", "--atol", "1e-12"])
     sim = np.load(tmp / "s.npz")
     u = RecordedInput(torch.as_tensor(tt), torch.as_tensor(0.1 * np.sin(tt))[:, None])
-    expected = ident.rollout(torch.tensor([-3.0, 0.0], dtype=torch.float64), torch.as_tensor(tt), u, method="dopri5")
-    assert np.allclose(sim["mean"], expected.numpy(), rtol=0, atol=1e-10) and "truth" in sim
+    expected = ident.rollout(torch.tensor([-3.0, 0.0], dtype=torch.float64), torch.as_tensor(tt), u, method="dopri5",
+                             rtol=1e-10, atol=1e-12)
+    # (tight tolerances: the adaptive steps may differ in the last bits between two processes' states; a wrong
+    # input signal, or another interpolation of it, moves the response by more than 1e-4)
+    assert np.allclose(sim["mean"], expected.numpy(), rtol=0, atol=1e-7) and "truth" in sim
+    linear = ident.rollout(torch.tensor([-3.0, 0.0], dtype=torch.float64), torch.as_tensor(tt),
+                           RecordedInput(torch.as_tensor(tt), torch.as_tensor(0.1 * np.sin(tt))[:, None], "linear"),
+                           method="dopri5", rtol=1e-10, atol=1e-12)
+    assert np.abs(sim["mean"] - linear.numpy()).max() > 1e-5
 
 
 @pytest.mark.parametrize("args, message", [
