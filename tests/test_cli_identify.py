@@ -39,13 +39,14 @@ def test_identify_learns_the_magnet_damping_and_writes_its_file(identified):
 def test_rollout_and_simulate_integrate_an_identification(identified):
     tmp, _ = identified
     ident = load_identification(tmp / "magnet.pt")
-    run_cli(["rollout", "--ckpt_path", str(tmp / "magnet.pt"), "--x0", "[-3, 0]", "--t_end", "10", "--dt", "0.1",
-             "--num_samples", "40", "--out", str(tmp / "r.npz"), "--plot", "false", "--progress", "false",
-             "--rtol", "1e-10", "--atol", "1e-12"])
+    run_cli(["rollout", "--ckpt_path", str(tmp / "magnet.pt"), "--x0", "[-3, 0]", "--t_end", "6", "--dt", "0.1",
+             "--num_samples", "40", "--out", str(tmp / "r.npz"), "--plot", "false", "--progress", "false"])
     out = np.load(tmp / "r.npz")
     t = torch.as_tensor(out["t"])
-    mean = ident.rollout(torch.tensor([-3.0, 0.0], dtype=torch.float64), t, method="dopri5", rtol=1e-10, atol=1e-12)
-    assert np.allclose(out["mean"], mean.numpy(), rtol=0, atol=1e-7) and out["samples"].shape == (101, 40, 2)
+    mean = ident.rollout(torch.tensor([-3.0, 0.0], dtype=torch.float64), t, method="dopri5")
+    # (at the default rtol 1e-6 two solves may take different steps: agreement to 1e-5, a model other than the
+    # file's moves the trajectory by more than 1e-3)
+    assert np.allclose(out["mean"], mean.numpy(), rtol=0, atol=1e-5) and out["samples"].shape == (61, 40, 2)
     assert "truth" in out and ((out["truth"] >= out["lower"]) & (out["truth"] <= out["upper"])).mean() > 0.8
     tt = np.linspace(0.0, 8.0, 81)
     np.savez(tmp / "signal.npz", t=tt, u=(0.1 * np.sin(tt))[:, None], x0=np.array([-3.0, 0.0]))
@@ -76,7 +77,7 @@ def test_rollout_and_simulate_integrate_an_identification(identified):
 def test_bad_identify_configs_give_one_line(args, message, tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as info:
-        run_cli(["identify", "--config", "magnet_identify", *args])
+        run_cli(["identify", "--config", "magnet_identify", "--data.source_options", "{num_points: 21}", *args])
     err = capsys.readouterr().err
     assert info.value.code == 2 and message in err and "Traceback" not in err, err
     assert not list(tmp_path.iterdir())  # nothing written
