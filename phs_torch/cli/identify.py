@@ -32,23 +32,21 @@ from jsonargparse import ActionConfigFile, ArgumentParser
 from ..bands import quantiles, sample_identified
 from ..errors import ConfigError
 from ..settings import NUM_THREADS_ENV, apply_thread_policy
-from ..structure import build_structure, entry_labels
+from ..structure import build_structure, named_entries
 from ..systems import CASES, MEASURED, get_case
 from ..training import (
-    IDENTIFICATION_FORMAT,
     Identification,
     identify,
     load_identification,
     read_identification_file,
     save_identification,
-    structure_parameters,
 )
 from ..trajectories import read_trajectory_file, trajectory_set
 from .configs import resolve_config_arguments
 from .integration import CheckpointInfo, Integrated, inspect_checkpoint
 
-__all__ = ["IDENTIFY_OPTIONS", "identify_from_config", "inspect_identification", "is_identification_file",
-           "inspect_model_file", "main", "rollout_identification"]
+__all__ = ["IDENTIFY_OPTIONS", "identify_from_config", "inspect_identification", "inspect_model_file", "main",
+           "rollout_identification"]
 
 #: identify()'s keyword arguments a config may set (``options:``), with their defaults
 IDENTIFY_OPTIONS: dict[str, Any] = {
@@ -156,12 +154,8 @@ def _report(ident: Identification, source: str, seconds: float) -> dict[str, Any
     try:
         entries = {name: {"value": v, "standard_error": se} for name, (v, se) in ident.entry_standard_errors().items()}
     except ValueError as err:  # a Hessian that is not positive definite: the fit stands, its standard errors do not
-        labels = entry_labels(ident.structure)
-        entries = {}
-        for name, p, constraint in structure_parameters(ident.structure):
-            values = (p if constraint is None else constraint.transform(p)).detach().reshape(-1).tolist()
-            for i, v in enumerate(values):
-                entries[labels.get(name, [f"{name}[{j}]" for j in range(len(values))])[i]] = {"value": v, "standard_error": None}
+        entries = {name: {"value": float(v.detach()), "standard_error": None}
+                   for name, v, _ in named_entries(ident.structure)[0]}
         warned.append(f"no standard errors: {err}")
     return {"source": source, "entries": entries, "warnings": warned, "seconds": seconds,
             "evaluations": ident.info.get("evaluations"), "loss": ident.info.get("loss")}
@@ -187,29 +181,28 @@ def main(argv: list[str] | None = None) -> Identification:
 
 
 # ------------------------------------------------------------------ rollout of an identification file
-def is_identification_file(path: str | Path) -> bool:
-    """Whether ``path`` is a file :func:`~phs_torch.training.save_identification` wrote (rather than a checkpoint)."""
-    try:
-        return read_identification_file(path, mmap=True)["format"] == IDENTIFICATION_FORMAT
-    except ConfigError:
-        return False
-
-
-def inspect_identification(path: str | Path) -> CheckpointInfo:
-    """The facts ``rollout`` checks its options against, for an identification file."""
-    archive = read_identification_file(path, mmap=True)
+def inspect_identification(path: str | Path, archive: dict[str, Any] | None = None) -> CheckpointInfo:
+    """The facts ``rollout`` checks its options against, for an identification file (``archive``: the file's,
+    if already read)."""
+    archive = read_identification_file(path, mmap=True) if archive is None else archive
     saved, source = archive["structure"], archive.get("source")
     case = None
     if source in CASES:  # data simulated from a known system: its true trajectories go in the plots and outputs
         candidate = get_case(source, "source (of the identification)")
         system = candidate.system()
         case = candidate if (system.n, system.structure.m) == (saved["n"], saved["m"]) else None
-    return CheckpointInfo(str(path), saved["n"], saved["m"], True, case)
+    return CheckpointInfo(str(path), saved["n"], saved["m"], True, case, identification=True)
 
 
 def inspect_model_file(path: str | Path) -> CheckpointInfo:
-    """The facts of a checkpoint (:func:`~phs_torch.cli.integration.inspect_checkpoint`) or of an identification file."""
-    return inspect_identification(path) if is_identification_file(path) else inspect_checkpoint(path)
+    """The facts of an identification file, or else of a checkpoint
+    (:func:`~phs_torch.cli.integration.inspect_checkpoint`, whose errors name what is wrong with it); the file is
+    read once (its tensors mapped, not loaded)."""
+    try:
+        archive = read_identification_file(path, mmap=True)
+    except ConfigError:
+        return inspect_checkpoint(path)
+    return inspect_identification(path, archive)
 
 
 def rollout_identification(path: str | Path, x0: Any, t: Any, u: Any, *, num_samples: int, seed: int, level: float,

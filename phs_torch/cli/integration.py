@@ -44,7 +44,8 @@ class CheckpointInfo:
     """What a checkpoint says about its model: ``n``, ``m``, whether it is exact, the known system
     its data were simulated from (None for a user's file) and, for a model trained in the standardised
     units of second-order data, those units (states, times and inputs are converted at the boundary:
-    the user's x0, t, u and the outputs are in the data's units, state ``(q, q')``)."""
+    the user's x0, t, u and the outputs are in the data's units, state ``(q, q')``). ``identification``: the
+    file is an identification (``phs-torch identify``), whose model works in the data's units itself."""
 
     path: str
     n: int
@@ -52,6 +53,7 @@ class CheckpointInfo:
     exact: bool
     case: KnownCase | None
     units: SecondOrderUnits | None = None
+    identification: bool = False
 
     def labels(self) -> list[str]:
         """The states' axis labels: the known system's names and units, ``q1.., q1'..`` for second-order

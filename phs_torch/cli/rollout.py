@@ -34,7 +34,7 @@ from ..dynamics import time_grid
 from ..errors import ConfigError
 from ..lightning import load_phs_checkpoint
 from .checks import check_device, check_grid, check_memory, check_sampling, check_solver, check_states
-from .identify import inspect_model_file, is_identification_file, rollout_identification
+from .identify import inspect_model_file, rollout_identification
 from .integration import check_posterior, integrate, sample_options, true_trajectory, write_outputs
 from .options import build_parser, parse_command
 
@@ -98,7 +98,7 @@ def rollout_checkpoint(
                        method, rtol, atol, device)
     t = time_grid(t_end, dt, t_start)
     u_t, info = checked["u"], checked["info"]
-    if is_identification_file(ckpt_path):  # in the data's units already
+    if info.identification:  # in the data's units already
         result = rollout_identification(ckpt_path, checked["x0"], t, u_t, num_samples=num_samples, seed=seed,
                                         level=level, structure_posterior=structure_posterior,
                                         num_features=num_features, solver=checked["solver"], device=checked["device"])

@@ -39,7 +39,7 @@ from ..dynamics import INTERPOLATIONS, RecordedInput
 from ..errors import ConfigError
 from ..lightning import load_phs_checkpoint
 from .checks import check_device, check_memory, check_sampling, check_solver, check_states
-from .identify import inspect_model_file, is_identification_file, rollout_identification
+from .identify import inspect_model_file, rollout_identification
 from .integration import (
     CheckpointInfo,
     check_posterior,
@@ -159,7 +159,7 @@ def simulate_checkpoint(
         u = RecordedInput(t, recorded, **kwargs)
         # a model trained in standardised units sees the input in them: its time and values converted
         model_u = u if info.units is None else RecordedInput(info.model_time(t), info.model_inputs(recorded), **kwargs)
-    if is_identification_file(ckpt_path):  # in the data's units already
+    if info.identification:  # in the data's units already
         result = rollout_identification(ckpt_path, start, t, u, num_samples=num_samples, seed=seed, level=level,
                                         structure_posterior=structure_posterior, num_features=num_features, solver=solver,
                                         device=dev)
