@@ -53,7 +53,7 @@ from .exact import fit_exact
 from .identification import Identification
 from .prefit import field_jacobian, prefit_structure, structure_parameters
 
-__all__ = ["Identification", "identify"]  # (Identification lives in .identification)
+__all__ = ["Identification", "hamiltonian_base_kernel", "identify"]  # (Identification lives in .identification)
 
 
 def _thinned_rows(estimate: DerivativeEstimate, points: int) -> Tensor:
@@ -172,7 +172,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
                 Sigma = Sigma[idx][:, idx]
             model = ExactPHSModel(X[sel], DX[sel], StandardisedStructure(structure, st), None if U is None else U[sel],
                                   likelihood=DenseNoiseGaussianLikelihood(Sigma, learn_scale=noise_scale == "learned"),
-                                  base_kernel=_base_kernel(hamiltonian_kernel, X.shape[1], X))
+                                  base_kernel=hamiltonian_base_kernel(hamiltonian_kernel, X.shape[1], X))
             with torch.no_grad():  # (exact measured derivatives: 1 % of the standardised derivatives' variance)
                 level = Sigma.diagonal().mean()  # (a float64 tensor: a Python float would pass through float32)
                 model.likelihood.noise = 1e-2 * (level if level > 0 else torch.ones_like(level))
@@ -212,8 +212,9 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
     return Identification(model, structure, st, estimate, list(dict.fromkeys(messages)), time.perf_counter() - began, info)
 
 
-def _base_kernel(kind: RadialKind, n: int, like: Tensor) -> Kernel | None:
-    """The base kernel of H for ``kind`` (None: the model's default SE)."""
+def hamiltonian_base_kernel(kind: RadialKind, n: int, like: Tensor) -> Kernel | None:
+    """The base kernel of H for ``kind`` (``hamiltonian_kernel``) on ``like``'s dtype and device (None: the
+    model's default SE)."""
     if kind == "se":
         return None
     return ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=n)).to(dtype=like.dtype, device=like.device)

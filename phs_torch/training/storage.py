@@ -24,15 +24,16 @@ from typing import Any
 
 import numpy as np
 import torch
-from gpytorch.kernels import MaternKernel, ScaleKernel
 from torch import Tensor
 
 from ..derivatives import DerivativeEstimate
 from ..errors import ConfigError
+from ..kernels.closed_form import radial_kind
 from ..models import ExactPHSModel
 from ..noise import DenseNoiseGaussianLikelihood
 from ..structure import PHSStructure, Standardisation, StandardisedStructure, build_structure
 from .identification import Identification
+from .identify import hamiltonian_base_kernel
 
 __all__ = ["IDENTIFICATION_FORMAT", "IdentificationFileError", "load_identification", "read_identification_file",
            "save_identification"]
@@ -71,7 +72,7 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
         "payload": payload,
         "state_dict": state,
         "covariance_blocks": _diagonal_blocks(covariance, lengths, model.n),
-        "hamiltonian_kernel": _kernel_kind(model),
+        "hamiltonian_kernel": radial_kind(model.covar_module.base_kernel),
         "standardisation": {"mu": ident.standardisation.mu.cpu(), "D": ident.standardisation.D.cpu(),
                             "T": float(ident.standardisation.T), "c": float(ident.standardisation.c)},
         "estimate": {f.name: _cpu(getattr(ident.estimate, f.name)) for f in fields(DerivativeEstimate)},
@@ -156,7 +157,7 @@ def load_identification(path: str | Path, structure: PHSStructure | None = None,
     state[_COVARIANCE] = covariance
     likelihood = DenseNoiseGaussianLikelihood(covariance, learn_scale="likelihood.raw_covariance_scale" in state)
     n = saved["n"]
-    base = None if archive["hamiltonian_kernel"] == "se" else ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=n)).double()
+    base = hamiltonian_base_kernel(archive["hamiltonian_kernel"], n, stz["mu"])
     model = ExactPHSModel.from_payload(archive["payload"], StandardisedStructure(structure, st), likelihood=likelihood,
                                        base_kernel=base)
     try:
@@ -181,10 +182,6 @@ def _diagonal_blocks(covariance: Tensor, lengths: list[int], n: int) -> list[Ten
     if len(blocks) > 1 and not torch.equal(torch.block_diag(*blocks), covariance):
         return [covariance.clone()]
     return blocks
-
-
-def _kernel_kind(model: ExactPHSModel) -> str:
-    return "matern52" if any(isinstance(m, MaternKernel) for m in model.modules()) else "se"
 
 
 def _check_spec(spec: dict[str, Any], structure: PHSStructure) -> None:
