@@ -209,14 +209,14 @@ def recipe_identify_hypermix(case: Case, trajs, seed: int) -> Fitted:
 
     fitted = recipe_identify(case, trajs, seed)
     ident = fitted.info.pop("identification")
-    st, cache = ident.standardisation, {}
+    cache = {}
 
     def sample(x0: Tensor, t: Tensor, u, S: int, seed: int) -> Tensor:
         if (S, seed) not in cache:
             cache[(S, seed)] = mixture_samples(ident.model, S, seed=seed, num_features=NUM_FEATURES)
-        out = [sample_rollout(paths, st.states(x0), t / st.T, ident.model_input(u), energy=None, rtol=1e-5,
-                              atol=1e-7).trajectories[:, :, 0] for paths in cache[(S, seed)]]
-        return st.data_states(torch.cat(out, 1))
+        out = [sample_rollout(paths, x0, t, u, energy=None, rtol=1e-5, atol=1e-7).trajectories[:, :, 0]
+               for paths in cache[(S, seed)]]  # (the samples keep the model's units transform: data units)
+        return torch.cat(out, 1)
 
     fitted.sample = sample
     return fitted

@@ -31,7 +31,15 @@ import torch
 from torch import Tensor
 from torch.utils.data import TensorDataset
 
-from .derivatives import DerivativeEstimate, estimate_derivatives, measured_derivatives, smoothing_autocorrelation_time
+from .derivatives import (
+    DerivativeEstimate,
+    TimeGPJoint,
+    TimeKernel,
+    estimate_derivatives,
+    estimate_with_error_model,
+    measured_derivatives,
+    smoothing_autocorrelation_time,
+)
 from .derivatives.inputs import check_order, first_device, validated_trajectories
 from .derivatives.units import SecondOrderUnits
 from .dynamics import sample_inputs
@@ -56,6 +64,9 @@ class PHSData:
         noise_scale: ``(N, n)`` factors on ``dx_var`` for the regression noise (see the module doc).
         units: the standardised units of second-order data (``prepare_data(..., standardize=True)``), in
             which x, dx, dx_var and u are given; None: the data's own units.
+        joint: the time-GP's joint error model of smoothed states and derivatives
+            (:func:`~phs_torch.derivatives.estimate_with_error_model`, ``prepare_data(..., error_model=...)``),
+            which the one recipe's errors-in-variables noise is built from; None without one.
     """
 
     x: Tensor
@@ -65,6 +76,7 @@ class PHSData:
     estimate: DerivativeEstimate
     noise_scale: Tensor | None = None
     units: SecondOrderUnits | None = None
+    joint: TimeGPJoint | None = None
 
     @property
     def num_points(self) -> int:
@@ -79,7 +91,7 @@ class PHSData:
         """Rows ``index`` of x, dx, dx_var, u and noise_scale (the estimate is kept whole)."""
         return PHSData(
             self.x[index], self.dx[index], self.dx_var[index], None if self.u is None else self.u[index],
-            self.estimate, None if self.noise_scale is None else self.noise_scale[index], self.units,
+            self.estimate, None if self.noise_scale is None else self.noise_scale[index], self.units, self.joint,
         )
 
 
@@ -116,6 +128,7 @@ def prepare_data(
     noise_scale: NoiseScale = "auto",
     order: int = 1,
     standardize: bool = False,
+    error_model: TimeKernel | None = None,
 ) -> PHSData:
     """Turn one or several trajectories into GP-PHS training data.
 
@@ -136,6 +149,9 @@ def prepare_data(
             ``(q, q')``, see the module doc; the estimator is called with ``order=2``).
         standardize: for ``order=2``, map states, derivatives, variances and inputs to the standardised
             units :attr:`PHSData.units` (see the module doc).
+        error_model: None, or the time kernel (``"matern52"``, ``"matern72"``, ``"se"``) of the one recipe's
+            estimate with its joint error model (:func:`~phs_torch.derivatives.estimate_with_error_model`, kept
+            in :attr:`PHSData.joint`; first order; ``estimator`` is then not used).
     """
     if states not in ("smoothed", "observed"):
         raise ValueError(f"`states` must be 'smoothed' or 'observed'; got {states!r}")
@@ -149,7 +165,12 @@ def prepare_data(
     # inputs are checked against the validated times before any estimation work
     ts, _ = validated_trajectories(t, x, torch.float64, first_device(t, x))
     u_rows = _input_rows(u, ts)
-    if dx is None:
+    if error_model is not None and order != 1:
+        raise ValueError("`error_model` needs order=1 (the joint error model is of first-order estimates)")
+    joint = None
+    if error_model is not None:
+        est, joint = estimate_with_error_model(t, x, time_kernel=error_model, dx=dx, dx_var=dx_var)
+    elif dx is None:
         # only estimators that can return the covariance (or the second order) need to accept the keyword
         options: dict[str, Any] = {"return_covariance": True} if return_covariance else {}
         if order == 2:
@@ -170,7 +191,7 @@ def prepare_data(
         scale = torch.full_like(est.dx_var, float(noise_scale))
     if order == 2:  # dq/dt are the velocity states themselves (see the module doc)
         scale[:, : est.dx.shape[1] // 2] = 0.0
-    data = PHSData(x=xs, dx=est.dx, dx_var=est.dx_var, u=u_rows, estimate=est, noise_scale=scale)
+    data = PHSData(x=xs, dx=est.dx, dx_var=est.dx_var, u=u_rows, estimate=est, noise_scale=scale, joint=joint)
     return standardized(data) if standardize else data
 
 

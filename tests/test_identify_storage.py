@@ -21,7 +21,7 @@ from phs_torch.training import (
     read_identification_file,
     save_identification,
 )
-from phs_torch.training.storage import _diagonal_blocks
+from phs_torch.noise import diagonal_blocks
 from test_identify import J2, _pendulum
 
 D64 = torch.float64
@@ -83,11 +83,17 @@ def test_a_loaded_identification_predicts_exactly_like_the_saved_one(options, de
 
 def test_the_covariance_is_stored_by_its_trajectory_blocks(default_fit, tmp_path):
     path = save_identification(default_fit, tmp_path / "ident.pt")
-    blocks = read_identification_file(path)["covariance_blocks"]
+    blocks = read_identification_file(path)["payload"]["dense_noise"]["blocks"]
     assert [tuple(b.shape) for b in blocks] == [(160, 160), (162, 162)]  # (N_k n)^2, not (N n)^2
     assert torch.equal(torch.block_diag(*blocks), default_fit.model.likelihood.fixed_covariance)
-    dense = torch.ones(6, 6, dtype=D64)  # coupled trajectories: kept whole
-    assert len(_diagonal_blocks(dense, [1, 2], 2)) == 1 and torch.equal(_diagonal_blocks(dense, [1, 2], 2)[0], dense)
+    assert not any("fixed_covariance" in k for k in default_fit.model.state_dict())  # not stored twice
+    dense = torch.ones(6, 6, dtype=D64)  # coupled: kept whole
+    assert len(diagonal_blocks(dense)) == 1 and torch.equal(diagonal_blocks(dense)[0], dense)
+    mixed = torch.block_diag(torch.ones(2, 2), torch.eye(3), torch.ones(1, 1)).to(D64)
+    mixed[0, 1] = mixed[1, 0] = 0.0  # a block with zeros inside it: still one block when a later row reaches past them
+    mixed[0, 1] = 0.5
+    assert [tuple(b.shape) for b in diagonal_blocks(mixed)] == [(2, 2), (1, 1), (1, 1), (1, 1), (1, 1)]
+    assert torch.equal(torch.block_diag(*diagonal_blocks(mixed)), mixed)
 
 
 def test_wrong_files_and_structures_are_refused(default_fit, tmp_path):

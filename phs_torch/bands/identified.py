@@ -1,9 +1,8 @@
 """Sampled trajectories of an :class:`~phs_torch.training.Identification`, in the data's units.
 
-The posterior Hamiltonians of the standardised model are drawn (with J/R from their Laplace
-approximation for a constant structure: their uncertainty matters for the bands on systems with few
-excited directions), rolled out in standardised time and converted back; the per-state affine map
-keeps every quantile of the band. Where the band's median reaches energies above those of the training
+The posterior Hamiltonians of the model are drawn (with J/R from their Laplace approximation for a constant
+structure: their uncertainty matters for the bands on systems with few excited directions) and rolled out in
+the data's units (the samples keep the model's units transform). Where the band's median reaches energies above those of the training
 data (:meth:`~phs_torch.training.Identification.relative_energy`), H is extrapolated by the GP prior and
 the band's coverage is not calibrated: a warning says so.
 """
@@ -39,7 +38,7 @@ def sample_identified(ident: Identification, x0: Any, t: Any, u: InputSignal = N
     (1 = the highest energy of the training states; None: never). On the generalisation suite the tests
     inside the training region stay at or below 1.01, and those outside it, whose 95 % bands covered
     50-99 %, reach 1.3-3.6 on seven of the eight systems (README)."""
-    model, st = ident.model, ident.standardisation
+    model = ident.model
     auto = structure_posterior == "auto"
     if auto:
         structure_posterior = "laplace" if model.structure.is_constant else None
@@ -54,9 +53,8 @@ def sample_identified(ident: Identification, x0: Any, t: Any, u: InputSignal = N
     paths = sample_hamiltonians(model, num_samples, seed=seed, num_features=num_features,
                                 structure_posterior=posterior)
     x0, t = torch.as_tensor(x0, dtype=torch.float64), torch.as_tensor(t, dtype=torch.float64)
-    bands = sample_rollout(paths, st.states(x0), t / st.T, ident.model_input(u), energy=None, method=method, rtol=rtol,
-                           atol=atol)
-    samples = st.data_states(bands.trajectories[:, :, 0] if x0.dim() == 1 else bands.trajectories)  # (T, S, [B,] n)
+    bands = sample_rollout(paths, x0, t, u, energy=None, method=method, rtol=rtol, atol=atol)  # (the model's units transform)
+    samples = bands.trajectories[:, :, 0] if x0.dim() == 1 else bands.trajectories  # (T, S, [B,] n)
     if warn_energy is not None:
         _warn_above_training_energy(ident, samples, t, float(warn_energy))
     return samples

@@ -23,7 +23,7 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from ..dynamics import InputSignal, RecordedInput, rollout
+from ..dynamics import InputSignal, RecordedInput, model_time_options, model_time_signal, rollout
 from ..sampling import GradientMethod, HamiltonianSamples, SampleVectorField
 from ..validation import as_tensor, check_finite, check_times
 
@@ -192,9 +192,17 @@ def sample_rollout(
     t = check_times(t, "t", min_points=1, dtype=ref.dtype, device=ref.device)
     if energy not in ("integrate", "evaluate", None):
         raise ValueError(f"`energy` must be 'integrate', 'evaluate' or None; got {energy!r}")
+    forcing = None if process_noise is None else _process_noise(process_noise, t, S, x0.shape[0], n)
+    tf = samples.transform
+    if tf is not None:  # integrate in the model's units and time (the tolerances mean the same in any units)
+        samples, x0, data_t, t = samples.in_model_units(), tf.states(x0), t, tf.time(t)
+        u = model_time_signal(u, samples.structure.m, tf.T)
+        options = model_time_options(options, tf.T)
+        if forcing is not None:
+            forcing = RecordedInput(t, tf.derivatives(forcing.values.view(t.shape[0], S, -1, n)).reshape(t.shape[0], -1), "zoh")
     field: SampleVectorField | _ForcedField = samples.vector_field(u, gradient)
-    if process_noise is not None:
-        field = _ForcedField(field, _process_noise(process_noise, t, S, x0.shape[0], n))
+    if forcing is not None:
+        field = _ForcedField(field, forcing)
     start = x0.expand(S, *x0.shape).clone()  # (S, B, n)
     kw = dict(method=method, rtol=rtol, atol=atol, options=options)
     with torch.no_grad():
@@ -205,6 +213,8 @@ def sample_rollout(
         else:
             traj = rollout(field, start, t, **kw)
             H = samples.evaluate(traj.movedim(1, 0)).movedim(0, 1) if energy == "evaluate" else None
+    if tf is not None:
+        t, traj, H = data_t, tf.data_states(traj), None if H is None else tf.data_energy(H)
     return TrajectoryBands.from_trajectories(t, traj, H, levels)
 
 

@@ -1,8 +1,16 @@
 """Dynamics: input signals (recorded, callable, constant), port-Hamiltonian vector fields and their
 integration (torchdiffeq)."""
 
-from .integrate import rollout, time_grid
-from .signals import INTERPOLATIONS, InputSignal, RecordedInput, as_input_signal, sample_inputs
+from .integrate import model_time_options, rollout, time_grid
+from .signals import (
+    INTERPOLATIONS,
+    InputSignal,
+    RecordedInput,
+    TimeScaledSignal,
+    as_input_signal,
+    model_time_signal,
+    sample_inputs,
+)
 from .vector_field import PHSVectorField
 
 __all__ = [
@@ -10,7 +18,10 @@ __all__ = [
     "InputSignal",
     "PHSVectorField",
     "RecordedInput",
+    "TimeScaledSignal",
     "as_input_signal",
+    "model_time_options",
+    "model_time_signal",
     "rollout",
     "sample_inputs",
     "time_grid",

@@ -16,9 +16,9 @@ from torchdiffeq import odeint
 from torchdiffeq._impl.odeint import SOLVERS  # torchdiffeq's own registry of solver names
 
 from ..validation import as_tensor, check_finite, check_positive, check_times
-from .signals import RecordedInput
+from .signals import RecordedInput, TimeScaledSignal
 
-__all__ = ["rollout", "time_grid"]
+__all__ = ["model_time_options", "rollout", "time_grid"]
 
 
 def time_grid(t_end: float, dt: float, t_start: float = 0.0) -> Tensor:
@@ -29,6 +29,20 @@ def time_grid(t_end: float, dt: float, t_start: float = 0.0) -> Tensor:
         raise ValueError(f"`t_end` must be larger than t_start = {t_start}; got {t_end}")
     steps = int(math.floor((t_end - t_start) / dt + 1e-9))
     return t_start + torch.arange(steps + 1, dtype=torch.float64) * dt
+
+
+def model_time_options(options: dict[str, Any] | None, T: Tensor | float) -> dict[str, Any] | None:
+    """torchdiffeq ``options`` given in the data's time for a rollout in the model time ``t / T``: a fixed
+    solver's ``step_size`` (and a ``grid_points`` array) scaled by 1/T, the rest as given."""
+    if not isinstance(options, dict):
+        return options
+    out = dict(options)
+    scale = float(T)
+    if isinstance(out.get("step_size"), (int, float)) and not isinstance(out.get("step_size"), bool):
+        out["step_size"] = out["step_size"] / scale
+    if isinstance(out.get("grid_points"), Tensor):
+        out["grid_points"] = out["grid_points"] / scale
+    return out
 
 
 def rollout(
@@ -63,7 +77,7 @@ def rollout(
     check_finite(x0, "x0")
     t = check_times(t, "t", min_points=1, dtype=x0.dtype, device=x0.device)
     signal = getattr(vector_field, "input_signal", None)
-    if isinstance(signal, RecordedInput):
+    if isinstance(signal, (RecordedInput, TimeScaledSignal)):
         signal.check_covers(t)
     if t.numel() == 1:
         return x0.unsqueeze(0).clone()

@@ -12,7 +12,8 @@ from torch import Tensor, nn
 from ..validation import as_tensor, check_finite, check_times
 from .spline import SPLINE_BOUNDARIES, SplineBoundary, spline_slopes
 
-__all__ = ["INTERPOLATIONS", "InputSignal", "RecordedInput", "as_input_signal", "sample_inputs"]
+__all__ = ["INTERPOLATIONS", "InputSignal", "RecordedInput", "TimeScaledSignal", "as_input_signal", "model_time_signal",
+           "sample_inputs"]
 
 Interpolation = Literal["zoh", "linear", "cubic"]
 INTERPOLATIONS: tuple[str, ...] = ("zoh", "linear", "cubic")
@@ -118,6 +119,29 @@ def as_input_signal(u: InputSignal, m: int) -> Callable[[Tensor], Tensor] | None
     if value.numel() != m:
         raise ValueError(f"a constant input `u` must have {m} entries (m); got {value.numel()}")
     return lambda t: value
+
+
+class TimeScaledSignal:
+    """``s -> u(T s)``: a signal of the data's time read in a model's time :math:`s = t / T` (a model that
+    integrates in standardised time). A recorded signal's span is checked in the data's time."""
+
+    def __init__(self, signal: Callable[[Tensor], Tensor], T: Tensor | float) -> None:
+        self.signal, self.T = signal, T
+
+    def __call__(self, s: Tensor) -> Tensor:
+        s = torch.as_tensor(s)
+        return self.signal(s * torch.as_tensor(self.T).to(s))
+
+    def check_covers(self, s: Tensor, name: str = "t") -> None:
+        """Refuse model times ``s`` whose data times leave a recorded signal's span (nothing to check otherwise)."""
+        if isinstance(self.signal, RecordedInput):
+            self.signal.check_covers(s * torch.as_tensor(self.T).to(s), name)
+
+
+def model_time_signal(u: InputSignal, m: int, T: Tensor | float) -> TimeScaledSignal | None:
+    """The input ``u`` of the data's time (any :data:`InputSignal`) as a signal of the model time ``t / T``."""
+    signal = as_input_signal(u, m)
+    return None if signal is None else TimeScaledSignal(signal, T)
 
 
 class _FiniteSignal:

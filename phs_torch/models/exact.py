@@ -33,9 +33,9 @@ from torch import Tensor
 
 from ..data import PHSData
 from ..kernels import PHSKernel
-from ..noise import RegressionNoise, RegressionNoiseLikelihood
+from ..noise import DenseNoiseGaussianLikelihood, RegressionNoise, RegressionNoiseLikelihood
 from ..settings import exact_computations
-from ..structure import PHSStructure
+from ..structure import PHSStructure, Standardisation, StandardisedStructure
 from ..validation import DEFAULT_DTYPE, as_tensor, check_finite, check_positive, check_states
 from .initialization import initialize_from_data
 from .mean import as_hamiltonian_mean, mean_drift
@@ -79,6 +79,10 @@ class ExactPHSModel(PHSPredictive, gpytorch.models.ExactGP):
         hamiltonian_mean: the prior mean m of H (:mod:`phs_torch.models.mean`): None (zero), a
             :class:`~phs_torch.models.mean.HamiltonianMean` such as ``KineticEnergy(n, velocity=[1])``, any
             differentiable module ``(..., n) -> (...)``, or a spec ``{type: kinetic, velocity: [1]}``.
+
+    With a :class:`~phs_torch.structure.StandardisedStructure` the training data are in its standardised units
+    and the model keeps its :class:`~phs_torch.structure.Standardisation` as ``transform``: every public
+    prediction, sample and rollout is then in the data's units (:mod:`phs_torch.models.posterior`).
 
     ``model(x)`` in eval mode is gpytorch's predictive distribution of the flattened, point-major
     :math:`f = A \nabla H` at ``x (M, n)``; the ``predict_*`` methods give shaped results.
@@ -128,6 +132,7 @@ class ExactPHSModel(PHSPredictive, gpytorch.models.ExactGP):
                 likelihood = GaussianLikelihood(noise_constraint=GreaterThan(1e-8))
         super().__init__(x, targets.reshape(-1), likelihood)
         self.covar_module = PHSKernel(structure, base_kernel)
+        self.add_module("transform", structure.standardisation if isinstance(structure, StandardisedStructure) else None)
         self.hamiltonian_mean = mean
         # the raw data: with learnable entries of G the targets dx - G u are recomputed at every evaluation
         self.register_buffer("train_dx", dx.clone(), persistent=False)
@@ -197,7 +202,9 @@ class ExactPHSModel(PHSPredictive, gpytorch.models.ExactGP):
         """What rebuilds this model besides its ``state_dict`` (which gpytorch's ``ExactGP`` does not fill
         with its data): ``train_x``, ``train_dx``, ``train_u``, the fixed noise variances, the spec of the
         prior mean of H (None without one; a mean without a spec must be given to :meth:`from_payload`) and,
-        with a :class:`~phs_torch.noise.RegressionNoiseLikelihood`, its layout and known variances."""
+        with a :class:`~phs_torch.noise.RegressionNoiseLikelihood`, its layout and known variances; with a units
+        transform its values (``transform``), with a dense noise covariance its per-trajectory blocks
+        (``dense_noise``, :meth:`~phs_torch.noise.DenseNoiseGaussianLikelihood.payload`)."""
         lik = self.likelihood
         fixed = lik.noise_covar.noise if isinstance(lik, FixedNoiseGaussianLikelihood) else None
         mean = self.hamiltonian_mean
@@ -208,6 +215,8 @@ class ExactPHSModel(PHSPredictive, gpytorch.models.ExactGP):
             "fixed_noise": None if fixed is None else fixed.detach().clone(),
             "hamiltonian_mean": None if mean is None else mean.spec(),
             "regression_noise": lik.payload() if isinstance(lik, RegressionNoiseLikelihood) else None,
+            "transform": None if self.transform is None else self.transform.values(),
+            "dense_noise": lik.payload() if isinstance(lik, DenseNoiseGaussianLikelihood) else None,
         }
 
     @classmethod
@@ -216,7 +225,8 @@ class ExactPHSModel(PHSPredictive, gpytorch.models.ExactGP):
         """A skeleton model on the data of :meth:`training_payload` (load its ``state_dict`` next);
         the fixed noise is restored exactly (the constructor would clamp it), the prior mean of H from its
         spec. ``kwargs`` go to the constructor (e.g. ``hamiltonian_mean`` for a mean without a spec, or the
-        ``likelihood`` of a model trained with one)."""
+        ``likelihood`` of a model trained with one). With a saved units transform, ``structure`` is the user's
+        (data-unit) structure and is wrapped in the saved standardisation."""
         x, dx, u, fixed = (payload.get(k) for k in ("train_x", "train_dx", "train_u", "fixed_noise"))
         n = structure.n
         if not isinstance(x, Tensor) or not isinstance(dx, Tensor) or x.dim() != 2 or x.shape[1] != n or dx.shape != x.shape:
@@ -226,6 +236,11 @@ class ExactPHSModel(PHSPredictive, gpytorch.models.ExactGP):
         kwargs.setdefault("hamiltonian_mean", payload.get("hamiltonian_mean"))
         if payload.get("regression_noise") is not None:
             kwargs.setdefault("likelihood", RegressionNoiseLikelihood.from_payload(payload["regression_noise"]))
+        if payload.get("dense_noise") is not None:
+            kwargs.setdefault("likelihood", DenseNoiseGaussianLikelihood.from_payload(payload["dense_noise"]))
+        units = payload.get("transform")
+        if units is not None and not isinstance(structure, StandardisedStructure):
+            structure = StandardisedStructure(structure, Standardisation(units["mu"], units["D"], units["T"], units["c"]))
         model = cls(x, dx, structure, u, noise=noise, learn_additional_noise=learn_additional_noise, initialize=False,
                     **kwargs)
         if fixed is not None:

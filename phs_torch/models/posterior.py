@@ -15,6 +15,13 @@ supplies :math:`C_q`, w and Q as a signed sum of factors :math:`Q = \sum_i s_i F
 products (:meth:`_explained_factors`); this mixin does the rest. With a prior mean m of H
 (:mod:`phs_torch.models.mean`) the pseudo-observations are of H - m, and the means of H, its gradient,
 f and y add m, :math:`\nabla m`, :math:`A \nabla m` and :math:`G^\top \nabla m`.
+
+A model that holds a units transform (``model.transform``, a
+:class:`~phs_torch.structure.Standardisation`: the model's GP lives in standardised states, time and
+energy) answers every public prediction in the data's units: states go in and come out in data units, H
+is scaled by c, gradients, derivatives and outputs by the congruence of the transform's module doc, and
+rollouts run in the data's time. The ``_model_*`` methods are the same quantities in the model's own units
+(what the fits, the samplers and the noise models work in).
 """
 
 from __future__ import annotations
@@ -29,9 +36,9 @@ import torch
 from gpytorch.distributions import MultivariateNormal
 from torch import Tensor, nn
 
-from ..dynamics import InputSignal, PHSVectorField, rollout
+from ..dynamics import InputSignal, PHSVectorField, model_time_options, model_time_signal, rollout
 from ..kernels import PHSKernel
-from ..structure import PHSStructure
+from ..structure import PHSStructure, Standardisation, StandardisedStructure
 from ..validation import as_tensor, check_finite, check_states
 from .mean import HamiltonianMean, mean_drift
 
@@ -75,14 +82,15 @@ def _differentiable_in_x(method: Callable[..., Any]) -> Callable[..., Any]:
 
 
 class _MeanDrift(nn.Module):
-    """x (..., n) -> posterior mean of (J - R) grad H at x."""
+    """x (..., n) -> posterior mean of (J - R) grad H at x (data units; ``model_units``: the model's)."""
 
-    def __init__(self, model: "PHSPredictive") -> None:
+    def __init__(self, model: "PHSPredictive", model_units: bool = False) -> None:
         super().__init__()
         self.model = model
+        self.model_units = model_units
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.model.drift(x)
+        return self.model._model_drift(x) if self.model_units else self.model.drift(x)
 
 
 class PHSPredictive:
@@ -96,6 +104,7 @@ class PHSPredictive:
     training: bool
     _cache: Any  # the model's cached posterior factors; dropped on train() and on device/dtype moves
     hamiltonian_mean: HamiltonianMean | None  # the prior mean of H (a submodule), or None
+    transform: Standardisation | None  # the units transform (a submodule), or None: the model speaks the data's units
 
     # ------------------------------------------------------------ to be provided by the model
     @property
@@ -135,6 +144,13 @@ class PHSPredictive:
     @property
     def n(self) -> int:
         return self.structure.n
+
+    @property
+    def data_structure(self) -> PHSStructure:
+        """The structure in the data's units: the user's own (``structure`` is the model's, standardised when the
+        model holds a units transform)."""
+        structure = self.structure
+        return structure.original if isinstance(structure, StandardisedStructure) else structure
 
     def mean_drift(self, x: Tensor) -> Tensor:
         r""":math:`A(x) \nabla m(x)` of the prior mean m for states ``(..., n)`` (zeros without one)."""
@@ -186,6 +202,15 @@ class PHSPredictive:
         """
         self._check_eval()
         x = self._test_points(x)
+        tf = self.transform
+        if tf is None:
+            return self._model_hamiltonian(x, return_var)
+        out = self._model_hamiltonian(tf.states(x), return_var)
+        if not return_var:
+            return tf.data_energy(out)
+        return tf.data_energy(out[0]), tf.data_energy(tf.data_energy(out[1]))
+
+    def _model_hamiltonian(self, x: Tensor, return_var: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         kernel = self.covar_module
         prior = (lambda xc: kernel.hamiltonian_covariance(xc, xc, diag=True)) if return_var else None
         mean, var = self._marginals(x, "hamiltonian", prior)
@@ -198,6 +223,10 @@ class PHSPredictive:
         r"""Posterior mean of :math:`\nabla H` at ``x (M, n)``: ``(M, n)``."""
         self._check_eval()
         x = self._test_points(x)
+        tf = self.transform
+        return self._model_gradient(x) if tf is None else tf.data_gradient(self._model_gradient(tf.states(x)))
+
+    def _model_gradient(self, x: Tensor) -> Tensor:
         w = self._pseudo_weights()
         out = [self._pseudo_cross(xc, "gradient") @ w for xc in torch.split(x, PREDICTION_CHUNK)]
         grad = torch.cat(out).view(-1, self.n)
@@ -206,6 +235,12 @@ class PHSPredictive:
     @_differentiable_in_x
     def drift(self, x: Tensor) -> Tensor:
         r"""Posterior mean of :math:`(J - R)\nabla H` for states of any batch shape ``(..., n)``."""
+        tf = self.transform
+        return self._model_drift(x) if tf is None else tf.data_derivatives(self._model_drift(tf.states(x)))
+
+    @_differentiable_in_x
+    def _model_drift(self, x: Tensor) -> Tensor:
+        """:meth:`drift` in the model's units."""
         flat = x.reshape(-1, self.n)
         out = (self._pseudo_cross(flat, "derivative") @ self._pseudo_weights()).view(x.shape)
         return out if self.hamiltonian_mean is None else out + self.mean_drift(x)
@@ -219,6 +254,19 @@ class PHSPredictive:
         """
         self._check_eval()
         x = self._test_points(x)
+        if u is not None:
+            u = check_finite(as_tensor(u, "u", dtype=x.dtype, device=x.device), "u")
+            if u.dim() > 1 and tuple(u.shape[:-1]) not in ((x.shape[0],), (1,)):
+                raise ValueError(f"`u` must have shape (m,) or (M, m) with M = {x.shape[0]} like `x`; got shape {tuple(u.shape)}")
+        tf = self.transform
+        if tf is None:
+            return self._model_derivative(x, u, return_var)
+        out = self._model_derivative(tf.states(x), u, return_var)
+        if not return_var:
+            return tf.data_derivatives(out)
+        return tf.data_derivatives(out[0]), tf.data_derivatives(tf.data_derivatives(out[1]))
+
+    def _model_derivative(self, x: Tensor, u: Tensor | None, return_var: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         kernel = self.covar_module
         prior = (lambda xc: kernel.forward(xc, xc, diag=True)) if return_var else None
         flat_mean, flat_var = self._marginals(x, "derivative", prior)
@@ -226,9 +274,6 @@ class PHSPredictive:
         if self.hamiltonian_mean is not None:
             mean = mean + self.mean_drift(x)
         if u is not None:
-            u = check_finite(as_tensor(u, "u", dtype=x.dtype, device=x.device), "u")
-            if u.dim() > 1 and tuple(u.shape[:-1]) not in ((x.shape[0],), (1,)):
-                raise ValueError(f"`u` must have shape (m,) or (M, m) with M = {x.shape[0]} like `x`; got shape {tuple(u.shape)}")
             mean = mean + self.structure.input_term(x, u)
         return (mean, flat_var.view(-1, self.n)) if return_var else mean
 
@@ -238,6 +283,15 @@ class PHSPredictive:
         ``(M, m)`` and, with ``return_var``, marginal variances ``(M, m)``."""
         self._check_eval()
         x = self._test_points(x)
+        tf = self.transform
+        if tf is None:
+            return self._model_output(x, return_var)
+        out = self._model_output(tf.states(x), return_var)
+        if not return_var:
+            return tf.data_outputs(out)
+        return tf.data_outputs(out[0]), tf.data_outputs(tf.data_outputs(out[1]))
+
+    def _model_output(self, x: Tensor, return_var: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         G = self.structure.input_matrix(x)  # (M, n, m)
         w = self._pseudo_weights()
         means, variances = [], []
@@ -254,15 +308,29 @@ class PHSPredictive:
         return (mean, torch.cat(variances)) if return_var else mean
 
     def vector_field(self, u: InputSignal = None) -> PHSVectorField:
-        """The posterior-mean vector field ``forward(t, x)`` (torchdiffeq form) with input ``u(t)``."""
+        """The posterior-mean vector field ``forward(t, x)`` (torchdiffeq form) with input ``u(t)``, in the data's
+        states and time."""
         self._check_eval()
-        return PHSVectorField(_MeanDrift(self), self.structure, u)
+        return PHSVectorField(_MeanDrift(self), self.data_structure, u)
 
     def rollout(self, x0: Any, t: Any, u: InputSignal = None, **odeint_kwargs: Any) -> Tensor:
         """Trajectories of the posterior-mean model from ``x0 (B, n)`` (or ``(n,)``) on ``t (T,)``:
-        ``(T, B, n)`` (or ``(T, n)``). ``odeint_kwargs``: ``method``, ``rtol``, ``atol``, ``options``."""
+        ``(T, B, n)`` (or ``(T, n)``). ``odeint_kwargs``: ``method``, ``rtol``, ``atol``, ``options``.
+
+        With a units transform the integration runs in the model's standardised states and time (so that the
+        solver's tolerances mean the same in any units) and the trajectories are returned in the data's."""
         self._check_eval()
         ref = self._reference
         x0 = as_tensor(x0, "x0", dtype=ref.dtype, device=ref.device)
+        tf = self.transform
         with torch.no_grad():
-            return rollout(self.vector_field(u), x0, t, n=self.n, **odeint_kwargs)
+            if tf is None:
+                return rollout(self.vector_field(u), x0, t, n=self.n, **odeint_kwargs)
+            if x0.dim() == 0 or x0.shape[-1] != self.n:
+                raise ValueError(f"`x0` must have shape (..., {self.n}); got shape {tuple(x0.shape)}")
+            t = as_tensor(t, "t", dtype=ref.dtype, device=ref.device)
+            field = PHSVectorField(_MeanDrift(self, model_units=True), self.structure,
+                                   model_time_signal(u, self.structure.m, tf.T))
+            if "options" in odeint_kwargs:
+                odeint_kwargs = {**odeint_kwargs, "options": model_time_options(odeint_kwargs["options"], tf.T)}
+            return tf.data_states(rollout(field, tf.states(x0), tf.time(t), n=self.n, **odeint_kwargs))

@@ -27,7 +27,7 @@ from torch import Tensor
 from ..data import PHSData
 from ..kernels import PHSKernel
 from ..likelihoods import KnownNoiseGaussianLikelihood
-from ..structure import PHSStructure
+from ..structure import PHSStructure, StandardisedStructure
 from ..validation import DEFAULT_DTYPE, check_states
 from .inducing import HamiltonianInducingStrategy, select_inducing_points
 from .initialization import initialize_from_data
@@ -85,6 +85,7 @@ class VariationalPHSModel(PHSPredictive, gpytorch.models.ApproximateGP):
         strategy = HamiltonianInducingStrategy(self, Z, distribution, learn_inducing_locations=learn_inducing_locations)
         super().__init__(strategy)
         self.covar_module = PHSKernel(structure, base_kernel)
+        self.add_module("transform", structure.standardisation if isinstance(structure, StandardisedStructure) else None)
         self.hamiltonian_mean = mean
         if likelihood is None:
             likelihood = KnownNoiseGaussianLikelihood(noise_constraint=GreaterThan(1e-10))

@@ -3,7 +3,7 @@ equation error (:class:`RegressionNoise`), its dense and whitened forms, the exa
 time-GP's joint error model with its dense-noise likelihood."""
 
 from .ar import ar_to_pacf, autocovariance, innovation_ratios, predictor_table, yule_walker
-from .errors_in_variables import DenseNoiseGaussianLikelihood, errors_in_variables_covariance
+from .errors_in_variables import DenseNoiseGaussianLikelihood, diagonal_blocks, errors_in_variables_covariance
 from .likelihood import RegressionNoiseLikelihood
 from .regression import RegressionNoise, Whitening, trajectory_positions
 
@@ -14,6 +14,7 @@ __all__ = [
     "Whitening",
     "ar_to_pacf",
     "autocovariance",
+    "diagonal_blocks",
     "errors_in_variables_covariance",
     "innovation_ratios",
     "predictor_table",

@@ -19,6 +19,8 @@ error's correlation structure, the regression's own likelihood its size).
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from gpytorch.constraints import GreaterThan, Positive
 from gpytorch.likelihoods import GaussianLikelihood
@@ -27,7 +29,7 @@ from torch import Tensor
 
 from ..derivatives import TimeGPJoint
 
-__all__ = ["DenseNoiseGaussianLikelihood", "errors_in_variables_covariance"]
+__all__ = ["DenseNoiseGaussianLikelihood", "diagonal_blocks", "errors_in_variables_covariance"]
 
 
 def _trajectory_block(Cxx: Tensor, Cdx: Tensor, Cdd: Tensor, Jf: Tensor | None) -> Tensor:
@@ -67,7 +69,8 @@ class DenseNoiseGaussianLikelihood(GaussianLikelihood):
     :math:`\sigma_0^2 I` only.
 
     Args:
-        covariance: :math:`\Sigma` ``(P, P)``, symmetric PSD (kept as the buffer ``fixed_covariance``).
+        covariance: :math:`\Sigma` ``(P, P)``, symmetric PSD (kept as the buffer ``fixed_covariance``; it is not in
+            the ``state_dict``: :meth:`payload` holds its diagonal blocks, which :meth:`from_payload` reassembles).
         noise_floor: lower bound of :math:`\sigma_0^2`.
         learn_scale: make :math:`c` a positive hyperparameter (start 1; raw parameter ``raw_covariance_scale``).
     """
@@ -78,13 +81,35 @@ class DenseNoiseGaussianLikelihood(GaussianLikelihood):
             raise ValueError(f"`covariance` must be a square matrix (P, P); got shape {tuple(covariance.shape)}")
         if not bool(torch.isfinite(covariance).all()):
             raise ValueError("`covariance` has NaN/inf entries")
-        self.register_buffer("fixed_covariance", covariance.detach().clone())
+        self.register_buffer("fixed_covariance", covariance.detach().clone(), persistent=False)
+        self.noise_floor = float(noise_floor)
         self.learn_scale = bool(learn_scale)
         if self.learn_scale:
             constraint = Positive()
             self.register_parameter("raw_covariance_scale", torch.nn.Parameter(
                 constraint.inverse_transform(torch.ones((), dtype=covariance.dtype, device=covariance.device))))
             self.register_constraint("raw_covariance_scale", constraint)
+
+    def payload(self) -> dict[str, Any]:
+        """What rebuilds this likelihood besides its ``state_dict``: the diagonal blocks of the covariance (one per
+        trajectory for an errors-in-variables covariance; :func:`diagonal_blocks`), the floor and ``learn_scale``."""
+        return {"blocks": diagonal_blocks(self.fixed_covariance.detach()), "noise_floor": self.noise_floor,
+                "learn_scale": self.learn_scale}
+
+    @classmethod
+    def from_payload(cls, payload: dict[str, Any]) -> "DenseNoiseGaussianLikelihood":
+        """The likelihood of :meth:`payload` (load its ``state_dict`` next)."""
+        blocks = payload.get("blocks")
+        if not isinstance(blocks, (list, tuple)) or not blocks or not all(isinstance(b, Tensor) and b.dim() == 2 for b in blocks):
+            raise ValueError("the dense noise payload must hold `blocks`, a list of square covariance tensors")
+        return cls(torch.block_diag(*blocks), float(payload.get("noise_floor", 1e-10)), bool(payload.get("learn_scale", False)))
+
+    def set_covariance(self, covariance: Tensor) -> None:
+        r"""Replace :math:`\Sigma` (same shape; e.g. the errors-in-variables covariance with a new Jacobian)."""
+        if covariance.shape != self.fixed_covariance.shape or not bool(torch.isfinite(covariance).all()):
+            raise ValueError(f"`covariance` must be a finite {tuple(self.fixed_covariance.shape)} matrix; got "
+                             f"shape {tuple(covariance.shape)}")
+        self.fixed_covariance = covariance.detach().to(self.fixed_covariance).clone()
 
     @property
     def covariance_scale(self) -> Tensor:
@@ -99,3 +124,15 @@ class DenseNoiseGaussianLikelihood(GaussianLikelihood):
             dense = self.fixed_covariance if not self.learn_scale else self.covariance_scale * self.fixed_covariance
             res = res + DenseLinearOperator(dense)
         return res
+
+
+def diagonal_blocks(covariance: Tensor) -> list[Tensor]:
+    """The finest diagonal blocks ``[(P_k, P_k)]`` of a block-diagonal ``covariance (P, P)`` (``torch.block_diag`` of
+    them is the matrix again): a block ends at index e when no row up to e has an entry right of e."""
+    nonzero = covariance != 0
+    P = covariance.shape[0]
+    cols = torch.arange(P, device=covariance.device)
+    last = torch.where(nonzero.any(-1), (nonzero * cols).amax(-1), cols)  # each row's last non-zero column
+    ends = torch.nonzero(last.cummax(0).values == cols).reshape(-1).tolist()
+    edges = [0] + [e + 1 for e in ends]
+    return [covariance[a:b, a:b].clone() for a, b in zip(edges[:-1], edges[1:])]

@@ -22,7 +22,7 @@ from ..kernels import to_point_major
 from ..models import ExactPHSModel, PolynomialMean, VariationalPHSModel
 from ..rng import generator, randn
 from ..settings import exact_computations
-from ..structure import PHSStructure
+from ..structure import PHSStructure, Standardisation
 from ..training import StructurePosterior, laplace_structure
 from ..validation import check_int
 from .fourier import FourierPrior
@@ -110,6 +110,12 @@ def _mean_path(model: ExactPHSModel | VariationalPHSModel) -> MeanPath | None:
     """A frozen copy of the model's prior mean of H as the samples' mean path (None without one)."""
     mean = model.hamiltonian_mean
     return None if mean is None else MeanPath(copy.deepcopy(mean))
+
+
+def _transform(model: ExactPHSModel | VariationalPHSModel) -> Standardisation | None:
+    """A copy of the model's units transform for its samples (None without one)."""
+    tf = getattr(model, "transform", None)
+    return None if tf is None else copy.deepcopy(tf)
 
 
 def _basis_weight_draws(model: ExactPHSModel, S: int, gen: torch.Generator | None) -> BasisWeightPath | None:
@@ -213,7 +219,7 @@ def _draw_exact(model: ExactPHSModel, S: int, F: int, frequencies: str, gen: tor
         weights = (A_train.transpose(-1, -2) @ v.unsqueeze(-1)).squeeze(-1) * inv_lam  # Lambda^{-1} A^T v: (S, N, n)
     update = DerivativeDataUpdate(X.clone(), weights, inv_lam.clone(), outputscale.clone())
     paths = [update] if extra is None else [update, extra]
-    return HamiltonianSamples(prior, paths, struct_copy, skew, dissipation, _mean_path(model))
+    return HamiltonianSamples(prior, paths, struct_copy, skew, dissipation, _mean_path(model), _transform(model))
 
 
 @draw_paths.register
@@ -238,4 +244,4 @@ def _draw_variational(model: VariationalPHSModel, S: int, F: int, frequencies: s
         c = torch.cholesky_solve(u - prior_at_Z, L).T  # (S, M)
     structure, skew, dissipation = _point_structure(model.structure, S, n)
     update = InducingValueUpdate(Z.clone(), c, inv_lam.clone(), outputscale.clone())
-    return HamiltonianSamples(prior, [update], structure, skew, dissipation, _mean_path(model))
+    return HamiltonianSamples(prior, [update], structure, skew, dissipation, _mean_path(model), _transform(model))

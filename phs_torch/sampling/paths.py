@@ -6,6 +6,11 @@ Each sample :math:`H_s = m + H^0_s + \sum_i U^{(i)}_s` is a deterministic, diffe
 :mod:`~phs_torch.sampling.mean` for the prior mean m of H, when the model has one). Since
 :math:`f_s = A_s \nabla H_s + G u` is a port-Hamiltonian vector field for every s, each sample obeys
 the power balance :math:`\dot H_s = -\nabla H_s^\top R_s \nabla H_s + y^\top u` exactly.
+
+Samples of a model with a units transform (:class:`~phs_torch.structure.Standardisation`) keep it: their values,
+gradients, matrices, input terms and vector fields are in the data's units and time (a congruence, so each
+sample stays a port-Hamiltonian system with the same power balance), while the paths themselves live in the
+model's units.
 """
 
 from __future__ import annotations
@@ -17,7 +22,7 @@ import torch
 from torch import Tensor, nn
 
 from ..dynamics import InputSignal, as_input_signal
-from ..structure import PHSStructure
+from ..structure import PHSStructure, Standardisation
 from .fourier import FourierPrior
 from .mean import BasisWeightPath, MeanPath
 from .updates import UpdatePath
@@ -64,6 +69,7 @@ class HamiltonianSamples(nn.Module):
         skew, dissipation: ``(S, n, n)`` J_s and R_s of a constant structure (one per sample, e.g.
             drawn from a Laplace approximation), None for a state-dependent one.
         mean: the mean path (the model's prior mean of H), or None.
+        transform: the model's units transform, or None (the paths are then in the data's units already).
 
     Shapes:
         * ``samples(x)``: shared states ``x (..., n)`` -> ``(S, ...)``.
@@ -73,14 +79,24 @@ class HamiltonianSamples(nn.Module):
     """
 
     def __init__(self, prior: FourierPrior, updates: Sequence[UpdatePath | BasisWeightPath], structure: PHSStructure,
-                 skew: Tensor | None, dissipation: Tensor | None, mean: MeanPath | None = None) -> None:
+                 skew: Tensor | None, dissipation: Tensor | None, mean: MeanPath | None = None,
+                 transform: Standardisation | None = None) -> None:
         super().__init__()
+        self.transform = transform
         self.prior_path = prior
         self.updates = nn.ModuleList(updates)
         self.mean_path = mean
         self.structure = structure
         self.register_buffer("skew", skew)
         self.register_buffer("dissipation", dissipation)
+
+    def in_model_units(self) -> "HamiltonianSamples":
+        """The same paths without the units transform (values, gradients and fields in the model's units; shares
+        this object's buffers)."""
+        if self.transform is None:
+            return self
+        return HamiltonianSamples(self.prior_path, list(self.updates), self.structure, self.skew, self.dissipation,
+                                  self.mean_path)
 
     # ------------------------------------------------------------------ sizes
     @property
@@ -132,7 +148,8 @@ class HamiltonianSamples(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         """All S samples at shared states ``x (..., n)``: ``(S, ...)``."""
         self._check(x, paired=False)
-        flat = x.reshape(-1, self.n)
+        tf = self.transform
+        flat = (x if tf is None else tf.states(x)).reshape(-1, self.n)
 
         def chunk(xc: Tensor) -> Tensor:
             out = self.prior_path.shared(xc)
@@ -141,13 +158,15 @@ class HamiltonianSamples(nn.Module):
             return out if self.mean_path is None else out + self.mean_path.shared(xc)  # (M, S)
 
         per_row = sum(u.num_points for u in self.updates) + self.num_samples * (self.n + 1) + self.num_features
-        return _chunked(chunk, flat, _rows_per_chunk(flat.shape[0], per_row), 0).T.reshape(self.num_samples, *x.shape[:-1])
+        out = _chunked(chunk, flat, _rows_per_chunk(flat.shape[0], per_row), 0).T.reshape(self.num_samples, *x.shape[:-1])
+        return out if tf is None else tf.data_energy(out)
 
     # ------------------------------------------------------------------ per-sample states
     def evaluate(self, x: Tensor) -> Tensor:
         """Sample s at its own states ``x[s]``: ``x (S, ..., n)`` -> ``(S, ...)`` (differentiable in x)."""
         self._check(x, paired=True)
-        flat = x.reshape(self.num_samples, -1, self.n)
+        tf = self.transform
+        flat = (x if tf is None else tf.states(x)).reshape(self.num_samples, -1, self.n)
 
         def chunk(xc: Tensor) -> Tensor:
             out = self.prior_path.paired_values(xc)
@@ -155,7 +174,8 @@ class HamiltonianSamples(nn.Module):
                 out = out + update.paired_values(xc)
             return out if self.mean_path is None else out + self.mean_path.paired_values(xc)
 
-        return _chunked(chunk, flat, _rows_per_chunk(flat.shape[1], self._per_row()), 1).reshape(x.shape[:-1])
+        out = _chunked(chunk, flat, _rows_per_chunk(flat.shape[1], self._per_row()), 1).reshape(x.shape[:-1])
+        return out if tf is None else tf.data_energy(out)
 
     def gradient(self, x: Tensor, method: GradientMethod = "closed_form") -> Tensor:
         r""":math:`\nabla H_s(x_s)` for per-sample states ``x (S, ..., n)``: ``(S, ..., n)``.
@@ -171,7 +191,8 @@ class HamiltonianSamples(nn.Module):
         if method != "closed_form":
             raise ValueError(f"`method` must be 'closed_form' or 'autograd'; got {method!r}")
         self._check(x, paired=True)
-        flat = x.reshape(self.num_samples, -1, self.n)
+        tf = self.transform
+        flat = (x if tf is None else tf.states(x)).reshape(self.num_samples, -1, self.n)
 
         def chunk(xc: Tensor) -> Tensor:
             out = self.prior_path.paired_gradients(xc)
@@ -179,15 +200,27 @@ class HamiltonianSamples(nn.Module):
                 out = out + update.paired(xc)[1]
             return out if self.mean_path is None else out + self.mean_path.paired_gradients(xc)
 
-        return _chunked(chunk, flat, _rows_per_chunk(flat.shape[1], self._per_row()), 1).reshape(x.shape)
+        out = _chunked(chunk, flat, _rows_per_chunk(flat.shape[1], self._per_row()), 1).reshape(x.shape)
+        return out if tf is None else tf.data_gradient(out)
 
     # ------------------------------------------------------------------ structure per sample
     def _matrices(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """J and R for per-sample states ``x (S, ..., n)``, broadcastable to ``(S, ..., n, n)``."""
+        tf = self.transform
         if self.skew is not None:
             shape = (self.num_samples,) + (1,) * (x.dim() - 2) + (self.n, self.n)
-            return self.skew.reshape(shape), self.dissipation.reshape(shape)
-        return self.structure.skew(x), self.structure.dissipation(x)
+            J, R = self.skew.reshape(shape), self.dissipation.reshape(shape)
+        else:
+            z = x if tf is None else tf.states(x)
+            J, R = self.structure.skew(z), self.structure.dissipation(z)
+        return (J, R) if tf is None else (tf.data_matrix(J), tf.data_matrix(R))
+
+    def input_term(self, x: Tensor, u: Tensor | None) -> Tensor:
+        """G(x) u at per-sample states ``x (S, ..., n)`` (zeros for u None)."""
+        tf = self.transform
+        if tf is None or u is None:
+            return self.structure.input_term(x, u)
+        return tf.data_derivatives(self.structure.input_term(tf.states(x), u))
 
     def interconnection(self, x: Tensor) -> Tensor:
         """A_s = J_s - R_s at per-sample states ``x (S, ..., n)``: broadcastable to ``(S, ..., n, n)``."""
@@ -206,7 +239,7 @@ class HamiltonianSamples(nn.Module):
         _, R = self._matrices(x)
         out = -(grad.unsqueeze(-2) @ R @ grad.unsqueeze(-1)).squeeze(-1).squeeze(-1)
         if u is not None and self.structure.G is not None:
-            out = out + (grad * self.structure.input_term(x, u)).sum(-1)
+            out = out + (grad * self.input_term(x, u)).sum(-1)
         return out
 
     def vector_field(self, u: InputSignal = None, method: GradientMethod = "closed_form") -> "SampleVectorField":
@@ -241,7 +274,7 @@ class SampleVectorField(nn.Module):
         grad = self.samples.gradient(x, self.method)
         dx = (self.samples.interconnection(x) @ grad.unsqueeze(-1)).squeeze(-1)
         if self.u is not None:
-            dx = dx + self.samples.structure.input_term(x, self.u(t))
+            dx = dx + self.samples.input_term(x, self.u(t))
         return dx, grad
 
     def forward(self, t: Tensor, x: Tensor) -> Tensor:

@@ -20,8 +20,8 @@ __all__ = ["Identification"]
 
 @dataclass
 class Identification:
-    """A fitted system: the exact ``model`` in standardised units, the user's ``structure`` (learned entries
-    read as usual), the ``standardisation``, the derivative ``estimate``, ``warnings``, ``seconds`` and
+    """A fitted system: the exact ``model`` (standardised inside, its ``transform`` the ``standardisation``: it
+    predicts in the data's units), the user's ``structure`` (learned entries read as usual), the derivative ``estimate``, ``warnings``, ``seconds`` and
     ``info`` (stage timings, evaluations, final loss). Predictions are in the data's units."""
 
     model: ExactPHSModel
@@ -45,8 +45,7 @@ class Identification:
     def to(self, device: torch.device | str) -> Identification:
         """Move this identification to ``device`` in place (like ``nn.Module.to``) and return it; the cached
         Laplace approximation is dropped."""
-        self.model.to(device)
-        self.standardisation = self.standardisation.to(device)
+        self.model.to(device)  # (the standardisation is the model's transform: it moves with it)
         self.estimate = self.estimate.to(device)
         self._posterior = None
         return self
@@ -54,7 +53,7 @@ class Identification:
     def hamiltonian(self, x: Tensor) -> Tensor:
         """Posterior-mean H at ``x (M, n)`` in the data's units (up to an additive constant): ``(M,)``."""
         with torch.no_grad():
-            return self.standardisation.c * self.model.predict_hamiltonian(self.standardisation.states(x))
+            return self.model.predict_hamiltonian(torch.as_tensor(x, dtype=torch.float64))
 
     def relative_energy(self, x: Tensor) -> Tensor:
         r"""Posterior-mean H at ``x (..., n)`` on the scale of the training data's energies: ``(...)``, 0 at the
@@ -77,17 +76,8 @@ class Identification:
         posterior = self.structure_posterior() if self.model.structure.is_constant else None
         return entry_standard_errors(self.model, posterior)
 
-    def model_input(self, u: InputSignal) -> InputSignal:
-        """An input signal of the data's time as the model's (standardised-time) signal."""
-        if u is None or not callable(u):
-            return u
-        T = self.standardisation.T
-        return lambda s: u(torch.as_tensor(s) * T)
-
     def rollout(self, x0: Tensor, t: Tensor, u: InputSignal = None, **odeint_kwargs: Any) -> Tensor:
         """Posterior-mean trajectory from ``x0 ((B,) n)`` at times ``t (T,)`` in the data's units: ``(T, [B,] n)``."""
-        st = self.standardisation
         odeint_kwargs = {"rtol": 1e-6, "atol": 1e-8, **odeint_kwargs}
-        x = self.model.rollout(st.states(torch.as_tensor(x0, dtype=torch.float64)), torch.as_tensor(t) / st.T,
-                               self.model_input(u), **odeint_kwargs)
-        return st.data_states(x)
+        return self.model.rollout(torch.as_tensor(x0, dtype=torch.float64), torch.as_tensor(t, dtype=torch.float64), u,
+                                  **odeint_kwargs)

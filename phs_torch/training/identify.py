@@ -1,24 +1,11 @@
-r"""Identification of a port-Hamiltonian system from noisy trajectories, robust by default.
+r"""Identification of a port-Hamiltonian system from noisy trajectories: the one recipe from Python.
 
-:func:`identify` is the recommended path for a system nobody tuned the library for. Every step is a
-default chosen by measurement on the generalisation suite (README, "Generalisation"):
-
-1. **Derivatives and their error model**: a Matern-5/2 time-GP per trajectory
-   (:func:`~phs_torch.derivatives.estimate_derivatives_matern`) gives the smoothed states, the
-   derivatives and their *joint* posterior covariances. (Measured on the suite: the SE time-GP's joint
-   covariance rules out the actual errors of nonlinear trajectories; the Matern-5/2 one overstates their
-   variance about 2x, the smoother Matern-7/2 one about 1.6x, whose bands are closer to nominal inside the
-   training region but shorter outside it, and whose fits take more L-BFGS evaluations: README.)
-2. **Units**: states, time and energy are standardised (:class:`~phs_torch.structure.StandardisedStructure`),
-   so that the fit is the same in any units; predictions are converted back.
-3. **Start**: the learnable J/R/G entries start at a polynomial-H pre-fit
-   (:func:`~phs_torch.training.prefit.prefit_structure`), which also warns about entries the data do not identify.
-4. **Noise**: the regression noise is the errors-in-variables covariance of the joint error model
-   (:func:`~phs_torch.noise.errors_in_variables_covariance`, dense per trajectory) plus a learned i.i.d.
-   part, with the Jacobian of the vector field of a first fit on at most ``coarse_points`` rows; the
-   exact MLL is then maximised on all rows from that first fit's values.
-5. **Checks**: every learnable entry that ends at a bound, or that the GP fit moved more than
-   ``disagreement`` times from the pre-fit, is named in a warning.
+:func:`identify` runs the steps of :mod:`phs_torch.training.recipe` (the Lightning module
+:class:`~phs_torch.lightning.ExactPHSLightningModule` runs the same functions): derivatives with their joint
+error model, standardised units kept on the model as its transform, the polynomial-H pre-fit start with its
+identifiability warnings, the errors-in-variables noise with a first fit on a thinned subset and the fit on all
+rows, and the bound and disagreement warnings. Every default was chosen by measurement on the generalisation
+suite (``experiments/generalisation.py``).
 """
 
 from __future__ import annotations
@@ -28,41 +15,28 @@ import warnings
 from typing import Any, Literal
 
 import torch
-from gpytorch.kernels import Kernel, MaternKernel, ScaleKernel
 from torch import Tensor
 
-from ..derivatives import (
-    DerivativeEstimate,
-    estimate_derivatives,
-    estimate_derivatives_matern,
-    measured_derivatives,
-    se_joint,
-)
+from ..derivatives import TIME_KERNELS, TimeKernel, estimate_with_error_model
 from ..kernels import RadialKind
-from ..models import ExactPHSModel, PolynomialBasis
-from ..noise import DenseNoiseGaussianLikelihood, errors_in_variables_covariance
-from ..structure import (
-    PHSStructure,
-    StandardisedStructure,
-    entry_labels,
-    standardisation_from_data,
-)
+from ..models import PolynomialBasis
+from ..structure import PHSStructure
 from ..validation import check_int, check_positive
 from .basis import BasisPrior, basis_marginal_loss, condition_on_basis
 from .exact import fit_exact
 from .identification import Identification
-from .prefit import field_jacobian, prefit_structure, structure_parameters
+from .recipe import (
+    NOISE_MODELS,
+    NoiseModel,
+    coarse_fit,
+    entry_disagreements,
+    entry_values,
+    recipe_model,
+    standardised_problem,
+    start_entries,
+)
 
-__all__ = ["Identification", "hamiltonian_base_kernel", "identify"]  # (Identification lives in .identification)
-
-
-def _thinned_rows(estimate: DerivativeEstimate, points: int) -> Tensor:
-    step = -(-estimate.t.shape[0] // points)
-    return torch.cat([torch.nonzero(estimate.trajectory == k).reshape(-1)[::step] for k in range(estimate.num_trajectories)])
-
-
-TimeKernel = Literal["matern52", "matern72", "se"]
-NoiseModel = Literal["errors_in_variables", "derivatives", "diagonal"]
+__all__ = ["Identification", "identify"]  # (Identification lives in .identification)
 
 
 def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: int = 4, coarse_points: int = 150,
@@ -118,9 +92,9 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
     """
     began = time.perf_counter()
     coarse_points = check_int(coarse_points, "coarse_points", minimum=10)
-    if time_kernel not in ("matern52", "matern72", "se"):
+    if time_kernel not in TIME_KERNELS:
         raise ValueError(f"`time_kernel` must be 'matern52', 'matern72' or 'se'; got {time_kernel!r}")
-    if noise not in ("errors_in_variables", "derivatives", "diagonal"):
+    if noise not in NOISE_MODELS:
         raise ValueError(f"`noise` must be 'errors_in_variables', 'derivatives' or 'diagonal'; got {noise!r}")
     if hamiltonian_kernel not in ("se", "matern52"):
         raise ValueError(f"`hamiltonian_kernel` must be 'se' or 'matern52'; got {hamiltonian_kernel!r}")
@@ -135,69 +109,25 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
     info: dict[str, Any] = {}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if dx is not None:
-            estimate, joint, noise = measured_derivatives(t, x, dx, dx_var), None, "diagonal"
-        elif time_kernel in ("matern52", "matern72"):
-            estimate, joint = estimate_derivatives_matern(t, x, kind=time_kernel)
-        elif time_kernel == "se":
-            estimate = estimate_derivatives(t, x)
-            joint = se_joint(estimate)
-        st = standardisation_from_data(estimate.x_smooth, estimate.dx, structure)
-        X, DX = st.states(estimate.x_smooth), st.derivatives(estimate.dx)
-        var = estimate.dx_var * st.derivative_scale().square()
-        joint_std = None if joint is None else joint.scaled(st.D, st.D / st.T)
+        estimate, joint = estimate_with_error_model(t, x, time_kernel=time_kernel, dx=dx, dx_var=dx_var)
+        problem = standardised_problem(estimate, joint, U, structure, noise)
         info["t_derivatives"] = time.perf_counter() - began
-        standardised = StandardisedStructure(structure, st)
-        with torch.no_grad():
-            Y = standardised.drift_targets(X, DX, U)
-        given = {name: p.detach().clone() for name, p, _ in structure_parameters(structure)}
-        weights = 1.0 / var.clamp_min(1e-12 * float(var.mean())) if bool((var > 0).any()) else torch.ones_like(var)
-        prefit = prefit_structure(standardised, X, Y, weights=weights, degree=degree, warn_rel_std=warn_rel_std)
-        if start == "given":
-            with torch.no_grad():
-                for name, p, _ in structure_parameters(structure):
-                    p.copy_(given[name])
+        prefit = start_entries(problem, structure, degree=degree, warn_rel_std=warn_rel_std, start=start)
         messages = list(prefit.warnings)
-        prefit_values = _values(structure)
-
-        def build(jacobian: Tensor | None, rows: Tensor | None = None) -> ExactPHSModel:
-            if noise == "diagonal":
-                Sigma = torch.diag(var.reshape(-1))
-            else:
-                Sigma = errors_in_variables_covariance(joint_std, jacobian if noise == "errors_in_variables" else None)
-            sel = slice(None) if rows is None else rows
-            if rows is not None:
-                n = X.shape[1]
-                idx = (rows[:, None] * n + torch.arange(n, device=rows.device)).reshape(-1)
-                Sigma = Sigma[idx][:, idx]
-            model = ExactPHSModel(X[sel], DX[sel], StandardisedStructure(structure, st), None if U is None else U[sel],
-                                  likelihood=DenseNoiseGaussianLikelihood(Sigma, learn_scale=noise_scale == "learned"),
-                                  base_kernel=hamiltonian_base_kernel(hamiltonian_kernel, X.shape[1], X))
-            with torch.no_grad():  # (exact measured derivatives: 1 % of the standardised derivatives' variance)
-                level = Sigma.diagonal().mean()  # (a float64 tensor: a Python float would pass through float32)
-                model.likelihood.noise = 1e-2 * (level if level > 0 else torch.ones_like(level))
-            return model
-
+        prefit_values = entry_values(structure)
+        X = problem.X
         prior = None
         if basis_degree is not None:
             prior = BasisPrior(PolynomialBasis(X.mean(0), X.std(0), basis_degree).to(X.device), basis_variance, learn_basis_variance)
-        objective = None if prior is None else (lambda m: basis_marginal_loss(m, prior))
-        jacobian = prefit.jacobian
-        evaluations = 0
-        first = build(jacobian, _thinned_rows(estimate, coarse_points) if X.shape[0] > coarse_points else None)
-        if prior is not None:  # its variances are trained with the model's hyperparameters
-            first.basis_prior = prior
-        evaluations += fit_exact(first, max_iter=max_iter, tolerance=tolerance, check_bounds=False, start="given",
-                                 objective=objective).evaluations
-        state = {k: v for k, v in first.state_dict().items() if "fixed_covariance" not in k}
-        if iterate and noise == "errors_in_variables":  # (the other noise models use no Jacobian)
-            if prior is not None:
-                condition_on_basis(first, prior)
-            jacobian = field_jacobian(first.drift, X)
-        del first
-        model = build(jacobian)
+        options = dict(noise_scale=noise_scale, hamiltonian_kernel=hamiltonian_kernel)
+        state, jacobian, evaluations = coarse_fit(problem, structure, prefit.jacobian, coarse_points=coarse_points,
+                                                  max_iter=max_iter, tolerance=tolerance, prior=prior, iterate=iterate,
+                                                  **options)
+        model = recipe_model(problem, structure, jacobian, **options)
+        objective = None
         if prior is not None:
             model.basis_prior = prior
+            objective = lambda m: basis_marginal_loss(m, prior)  # noqa: E731
         model.load_state_dict(state, strict=False)
         fit = fit_exact(model, max_iter=max_iter, tolerance=tolerance, start="given", objective=objective)
         if prior is not None:
@@ -205,19 +135,12 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             del model.basis_prior  # the fitted variances live on in the weights' posterior covariance
             info["basis_variances"] = prior.variances().detach().tolist()
         info.update(evaluations=evaluations + fit.evaluations, loss=fit.loss, t_prefit=prefit.seconds)
-        messages += _disagreements(structure, prefit_values, disagreement)  # (fit_exact warned about bounds)
+        messages += entry_disagreements(structure, prefit_values, disagreement)  # (fit_exact warned about bounds)
     messages = [str(w.message) for w in caught] + messages
     for message in dict.fromkeys(messages):
         warnings.warn(message, UserWarning, stacklevel=2)
-    return Identification(model, structure, st, estimate, list(dict.fromkeys(messages)), time.perf_counter() - began, info)
-
-
-def hamiltonian_base_kernel(kind: RadialKind, n: int, like: Tensor) -> Kernel | None:
-    """The base kernel of H for ``kind`` (``hamiltonian_kernel``) on ``like``'s dtype and device (None: the
-    model's default SE)."""
-    if kind == "se":
-        return None
-    return ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=n)).to(dtype=like.dtype, device=like.device)
+    return Identification(model, structure, problem.standardisation, estimate, list(dict.fromkeys(messages)),
+                          time.perf_counter() - began, info)
 
 
 def _stacked_inputs(t: Any, u: Any, m: int) -> Tensor | None:
@@ -238,19 +161,3 @@ def _stacked_inputs(t: Any, u: Any, m: int) -> Tensor | None:
     if not bool(torch.isfinite(U).all()):
         raise ValueError("`u` has NaN/inf values")
     return U
-
-
-def _values(structure: PHSStructure) -> dict[str, Tensor]:
-    return {name: (p if c is None else c.transform(p)).detach().clone().reshape(-1) for name, p, c in structure_parameters(structure)}
-
-
-def _disagreements(structure: PHSStructure, before: dict[str, Tensor], factor: float) -> list[str]:
-    out, labels = [], entry_labels(structure)
-    for name, value in _values(structure).items():
-        label = labels.get(name, [f"{name}[{i}]" for i in range(value.numel())])
-        for i, (v, b) in enumerate(zip(value.tolist(), before[name].tolist())):
-            if b != 0 and not (1 / factor <= abs(v / b) <= factor):
-                out.append(f"learnable structure entry {label[i]}: the GP fit ({v:.4g}) and the polynomial-H pre-fit "
-                           f"({b:.4g}) differ by more than {factor:g}x: the data may not identify it (the GP prior on H, "
-                           "not the data, decides)")
-    return out

@@ -5,7 +5,7 @@ with ``torch.load(weights_only=True)``, so a file runs no pickled code):
 
 * the standardised model's training data and ``state_dict`` (gpytorch's ``ExactGP`` keeps its data outside
   the state dict; :meth:`~phs_torch.models.ExactPHSModel.training_payload`), with the errors-in-variables
-  covariance stored as its per-trajectory diagonal blocks (it is block diagonal: trajectories are independent);
+  covariance as its per-trajectory diagonal blocks (it is block diagonal: trajectories are independent);
 * the standardisation ``(mu, D, T, c)``, the derivative estimate, the warnings, timings and ``info``;
 * the structure's spec (:func:`~phs_torch.structure.build_structure`) when one is given, so that
   :func:`load_identification` can rebuild the structure itself.
@@ -33,14 +33,13 @@ from ..models import ExactPHSModel
 from ..noise import DenseNoiseGaussianLikelihood
 from ..structure import PHSStructure, Standardisation, StandardisedStructure, build_structure
 from .identification import Identification
-from .identify import hamiltonian_base_kernel
+from .recipe import hamiltonian_base_kernel
 
 __all__ = ["IDENTIFICATION_FORMAT", "IdentificationFileError", "load_identification", "read_identification_file",
            "save_identification"]
 
 #: the ``format`` entry of an identification file (a later layout gets a new number)
 IDENTIFICATION_FORMAT = "phs_torch.identification/1"
-_COVARIANCE = "likelihood.fixed_covariance"
 
 
 class IdentificationFileError(ConfigError):
@@ -64,14 +63,11 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
         _check_spec(structure_spec, model.structure.original)
     prefix = next(name for name, module in model.named_modules() if module is model.structure.original)
     state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
-    covariance = state.pop(_COVARIANCE)
-    lengths = ident.estimate.lengths
     payload = {k: v if not isinstance(v, Tensor) else v.cpu() for k, v in model.training_payload().items()}
     archive = {
         "format": IDENTIFICATION_FORMAT,
         "payload": payload,
         "state_dict": state,
-        "covariance_blocks": _diagonal_blocks(covariance, lengths, model.n),
         "hamiltonian_kernel": radial_kind(model.covar_module.base_kernel),
         "standardisation": {"mu": ident.standardisation.mu.cpu(), "D": ident.standardisation.D.cpu(),
                             "T": float(ident.standardisation.T), "c": float(ident.standardisation.c)},
@@ -88,7 +84,7 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
     return path
 
 
-_KEYS = ("payload", "state_dict", "covariance_blocks", "hamiltonian_kernel", "standardisation", "estimate",
+_KEYS = ("payload", "state_dict", "hamiltonian_kernel", "standardisation", "estimate",
          "structure_spec", "structure", "warnings", "seconds", "info")
 
 
@@ -153,9 +149,10 @@ def load_identification(path: str | Path, structure: PHSStructure | None = None,
         structure.load_state_dict(own, strict=True)
     except RuntimeError as err:
         raise IdentificationFileError(f"`structure` does not have the form of the identified one in {path}: {err}") from None
-    covariance = torch.block_diag(*archive["covariance_blocks"])
-    state[_COVARIANCE] = covariance
-    likelihood = DenseNoiseGaussianLikelihood(covariance, learn_scale="likelihood.raw_covariance_scale" in state)
+    try:
+        likelihood = DenseNoiseGaussianLikelihood.from_payload(archive["payload"]["dense_noise"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise IdentificationFileError(f"{path} is a damaged identification file: its noise covariance: {err}") from None
     n = saved["n"]
     base = hamiltonian_base_kernel(archive["hamiltonian_kernel"], n, stz["mu"])
     model = ExactPHSModel.from_payload(archive["payload"], StandardisedStructure(structure, st), likelihood=likelihood,
@@ -170,18 +167,6 @@ def load_identification(path: str | Path, structure: PHSStructure | None = None,
     if device is not None and device.type != "cpu":
         ident.to(device)
     return ident
-
-
-def _diagonal_blocks(covariance: Tensor, lengths: list[int], n: int) -> list[Tensor]:
-    """The per-trajectory diagonal blocks of the point-major covariance ``(N n, N n)``, or the whole matrix when
-    it is not block diagonal (then one block)."""
-    edges = torch.tensor([0, *lengths]).cumsum(0) * n
-    if int(edges[-1]) != covariance.shape[0]:
-        return [covariance.clone()]
-    blocks = [covariance[a:b, a:b].clone() for a, b in zip(edges[:-1].tolist(), edges[1:].tolist())]
-    if len(blocks) > 1 and not torch.equal(torch.block_diag(*blocks), covariance):
-        return [covariance.clone()]
-    return blocks
 
 
 def _check_spec(spec: dict[str, Any], structure: PHSStructure) -> None:

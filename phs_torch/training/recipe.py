@@ -1,0 +1,200 @@
+r"""The one recipe's steps: how every exact GP-PHS model is trained, from Python and from Lightning.
+
+The steps, each a function here, each a default chosen by measurement on the generalisation suite
+(``experiments/generalisation.py``):
+
+1. **Derivatives and their error model** (:func:`~phs_torch.derivatives.estimate_with_error_model`): a
+   Matern-5/2 time-GP per trajectory gives the smoothed states, the derivatives and their joint posterior
+   covariance (done before these steps: by :func:`~phs_torch.training.identify` or by the data module).
+2. **Units** (:func:`standardised_problem`): states, time and energy standardised
+   (:class:`~phs_torch.structure.StandardisedStructure`); the model keeps the map as its units transform, so
+   it predicts in the data's units.
+3. **Start** (:func:`start_entries`): the learnable J/R/G entries start at a polynomial-H pre-fit
+   (:func:`~phs_torch.training.prefit.prefit_structure`), which also warns about entries the data do not
+   identify.
+4. **Noise** (:meth:`RecipeProblem.noise_covariance`, :func:`recipe_model`): the errors-in-variables covariance
+   of the joint error model (McHutchon & Rasmussen, NeurIPS 2011) with the vector field's Jacobian, plus a
+   learned i.i.d. part. A first fit on at most ``coarse_points`` rows (:func:`coarse_fit`) gives the Jacobian
+   of its vector field; the exact marginal likelihood is then maximised on all rows from that fit's values.
+5. **Checks** (:func:`entry_disagreements`, and the bound warnings of
+   :func:`~phs_torch.training.bounds.warn_at_bounds`): every learnable entry that ends at a bound, or that
+   the GP fit moved more than ``disagreement`` times from the pre-fit, is named in a warning.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from gpytorch.kernels import Kernel, MaternKernel, ScaleKernel
+from torch import Tensor
+
+from ..derivatives import DerivativeEstimate, TimeGPJoint
+from ..kernels import RadialKind
+from ..models import ExactPHSModel
+from ..noise import DenseNoiseGaussianLikelihood, errors_in_variables_covariance
+from ..structure import PHSStructure, Standardisation, StandardisedStructure, entry_labels, standardisation_from_data
+from .basis import BasisPrior, basis_marginal_loss, condition_on_basis
+from .exact import fit_exact
+from .prefit import PrefitResult, field_jacobian, prefit_structure, structure_parameters
+
+__all__ = ["NOISE_MODELS", "NoiseModel", "RecipeProblem", "coarse_fit", "entry_disagreements", "entry_values",
+           "hamiltonian_base_kernel", "recipe_model", "standardised_problem", "start_entries"]
+
+NoiseModel = Literal["errors_in_variables", "derivatives", "diagonal"]
+NOISE_MODELS: tuple[str, ...] = ("errors_in_variables", "derivatives", "diagonal")
+
+
+@dataclass
+class RecipeProblem:
+    """The standardised regression problem (step 2): the data-unit ``estimate`` and ``joint`` error model (None
+    for measured derivatives), the ``standardisation``, the standardised states ``X``, derivatives ``DX`` and
+    derivative variances ``var`` ``(N, n)``, the inputs ``U (N, m)`` (None without), the standardised joint
+    ``joint_std`` and the ``noise`` model (``"diagonal"`` whenever there is no joint)."""
+
+    estimate: DerivativeEstimate
+    joint: TimeGPJoint | None
+    standardisation: Standardisation
+    X: Tensor
+    DX: Tensor
+    U: Tensor | None
+    var: Tensor
+    joint_std: TimeGPJoint | None
+    noise: NoiseModel
+
+    @property
+    def num_points(self) -> int:
+        return self.X.shape[0]
+
+    def noise_covariance(self, jacobian: Tensor | None, rows: Tensor | None = None) -> Tensor:
+        r"""The fixed noise covariance ``(R n, R n)`` (point-major) of the regression on ``rows`` (None: all N):
+        the diagonal of the derivative variances, or the dense errors-in-variables covariance with the vector
+        field's ``jacobian (N, n, n)`` (``"derivatives"``: without it, :math:`C_{dd}` alone)."""
+        if self.noise == "diagonal":
+            Sigma = torch.diag(self.var.reshape(-1))
+        else:
+            Sigma = errors_in_variables_covariance(self.joint_std, jacobian if self.noise == "errors_in_variables" else None)
+        if rows is None:
+            return Sigma
+        n = self.X.shape[1]
+        idx = (rows[:, None] * n + torch.arange(n, device=rows.device)).reshape(-1)
+        return Sigma[idx][:, idx]
+
+    def prefit_weights(self) -> Tensor:
+        """Weights ``(N, n)`` of the pre-fit: the inverse derivative variances (ones when all are zero)."""
+        var = self.var
+        return 1.0 / var.clamp_min(1e-12 * float(var.mean())) if bool((var > 0).any()) else torch.ones_like(var)
+
+    def thinned_rows(self, points: int) -> Tensor | None:
+        """Every k-th row of each trajectory, about ``points`` in all (None when there are no more rows)."""
+        if self.num_points <= points:
+            return None
+        estimate = self.estimate
+        step = -(-estimate.t.shape[0] // points)
+        return torch.cat([torch.nonzero(estimate.trajectory == k).reshape(-1)[::step]
+                          for k in range(estimate.num_trajectories)])
+
+
+def standardised_problem(estimate: DerivativeEstimate, joint: TimeGPJoint | None, U: Tensor | None,
+                         structure: PHSStructure, noise: NoiseModel = "errors_in_variables") -> RecipeProblem:
+    """Step 2: the standardisation of the smoothed states and derivatives (and of the structure at its start,
+    :func:`~phs_torch.structure.standardisation_from_data`) and the problem in its units."""
+    if noise not in NOISE_MODELS:
+        raise ValueError(f"`noise` must be one of {NOISE_MODELS}; got {noise!r}")
+    st = standardisation_from_data(estimate.x_smooth, estimate.dx, structure)
+    X, DX = st.states(estimate.x_smooth), st.derivatives(estimate.dx)
+    var = estimate.dx_var * st.derivative_scale().square()
+    joint_std = None if joint is None else joint.scaled(st.D, st.D / st.T)
+    return RecipeProblem(estimate, joint, st, X, DX, U, var, joint_std, noise if joint is not None else "diagonal")
+
+
+def start_entries(problem: RecipeProblem, structure: PHSStructure, *, degree: int = 4, warn_rel_std: float = 0.25,
+                  start: Literal["prefit", "given"] = "prefit") -> PrefitResult:
+    """Step 3: the polynomial-H pre-fit of the standardised problem sets the learnable entries of ``structure``
+    (``start="given"``: they keep their values; the pre-fit still runs for its warnings and Jacobian)."""
+    if start not in ("prefit", "given"):
+        raise ValueError(f"`start` must be 'prefit' or 'given'; got {start!r}")
+    given = {name: p.detach().clone() for name, p, _ in structure_parameters(structure)}
+    standardised = StandardisedStructure(structure, problem.standardisation)
+    with torch.no_grad():
+        Y = standardised.drift_targets(problem.X, problem.DX, problem.U)
+    prefit = prefit_structure(standardised, problem.X, Y, weights=problem.prefit_weights(), degree=degree,
+                              warn_rel_std=warn_rel_std)
+    if start == "given":
+        with torch.no_grad():
+            for name, p, _ in structure_parameters(structure):
+                p.copy_(given[name])
+    return prefit
+
+
+def hamiltonian_base_kernel(kind: RadialKind, n: int, like: Tensor) -> Kernel | None:
+    """The base kernel of H for ``kind`` (``"se"``: None, the model's default SE; ``"matern52"``) on ``like``'s
+    dtype and device."""
+    if kind == "se":
+        return None
+    if kind != "matern52":
+        raise ValueError(f"`hamiltonian_kernel` must be 'se' or 'matern52'; got {kind!r}")
+    return ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=n)).to(dtype=like.dtype, device=like.device)
+
+
+def recipe_model(problem: RecipeProblem, structure: PHSStructure, jacobian: Tensor | None, rows: Tensor | None = None, *,
+                 noise_scale: Literal["fixed", "learned"] = "fixed", hamiltonian_kernel: RadialKind = "se") -> ExactPHSModel:
+    """Step 4: the exact model of the standardised problem on ``rows`` (None: all), its noise the covariance of
+    :meth:`RecipeProblem.noise_covariance` with ``jacobian`` plus a learned i.i.d. part (starting at 1 % of the
+    covariance's mean diagonal), its units transform the problem's standardisation."""
+    Sigma = problem.noise_covariance(jacobian, rows)
+    sel = slice(None) if rows is None else rows
+    X, DX, U = problem.X[sel], problem.DX[sel], None if problem.U is None else problem.U[sel]
+    model = ExactPHSModel(X, DX, StandardisedStructure(structure, problem.standardisation), U,
+                          likelihood=DenseNoiseGaussianLikelihood(Sigma, learn_scale=noise_scale == "learned"),
+                          base_kernel=hamiltonian_base_kernel(hamiltonian_kernel, X.shape[1], X))
+    with torch.no_grad():  # (exact measured derivatives: 1 % of the standardised derivatives' variance)
+        level = Sigma.diagonal().mean()  # (a float64 tensor: a Python float would pass through float32)
+        model.likelihood.noise = 1e-2 * (level if level > 0 else torch.ones_like(level))
+    return model
+
+
+def coarse_fit(problem: RecipeProblem, structure: PHSStructure, jacobian: Tensor | None, *, coarse_points: int = 150,
+               max_iter: int = 200, tolerance: float = 1e-9, noise_scale: Literal["fixed", "learned"] = "fixed",
+               hamiltonian_kernel: RadialKind = "se", prior: BasisPrior | None = None,
+               iterate: bool = True) -> tuple[dict[str, Tensor], Tensor | None, int]:
+    """Step 4's first fit: the model on at most ``coarse_points`` rows from the pre-fit's ``jacobian``, fitted by
+    the exact marginal likelihood (``structure``'s entries are fitted in place; with a basis ``prior`` its
+    marginal likelihood, :func:`~phs_torch.training.basis.basis_marginal_loss`). Returns its ``state_dict`` (to
+    start the fit on all rows from), the Jacobian of its vector field at all states (with ``iterate`` and the
+    errors-in-variables noise; else ``jacobian`` as given) and its loss evaluations."""
+    first = recipe_model(problem, structure, jacobian, problem.thinned_rows(coarse_points), noise_scale=noise_scale,
+                         hamiltonian_kernel=hamiltonian_kernel)
+    objective = None
+    if prior is not None:  # its variances are trained with the model's hyperparameters
+        first.basis_prior = prior
+        objective = lambda m: basis_marginal_loss(m, prior)  # noqa: E731
+    evaluations = fit_exact(first, max_iter=max_iter, tolerance=tolerance, check_bounds=False, start="given",
+                            objective=objective).evaluations
+    state = dict(first.state_dict())
+    if iterate and problem.noise == "errors_in_variables":  # (the other noise models use no Jacobian)
+        if prior is not None:
+            condition_on_basis(first, prior)
+        jacobian = field_jacobian(first._model_drift, problem.X)
+    return state, jacobian, evaluations
+
+
+def entry_values(structure: PHSStructure) -> dict[str, Tensor]:
+    """The learnable entries of ``structure`` after their constraints: ``{parameter name: (k,)}``."""
+    return {name: (p if c is None else c.transform(p)).detach().clone().reshape(-1)
+            for name, p, c in structure_parameters(structure)}
+
+
+def entry_disagreements(structure: PHSStructure, before: dict[str, Tensor], factor: float) -> list[str]:
+    """Step 5: a message for every entry whose value and ``before`` (the pre-fit's, :func:`entry_values`) differ
+    by more than ``factor``."""
+    out, labels = [], entry_labels(structure)
+    for name, value in entry_values(structure).items():
+        label = labels.get(name, [f"{name}[{i}]" for i in range(value.numel())])
+        for i, (v, b) in enumerate(zip(value.tolist(), before[name].tolist())):
+            if b != 0 and not (1 / factor <= abs(v / b) <= factor):
+                out.append(f"learnable structure entry {label[i]}: the GP fit ({v:.4g}) and the polynomial-H pre-fit "
+                           f"({b:.4g}) differ by more than {factor:g}x: the data may not identify it (the GP prior on H, "
+                           "not the data, decides)")
+    return out
