@@ -7,7 +7,11 @@
 #
 # Data: with no data.path, data.source simulates the paper's training set (x0 = [5, 0], u = 0.1 sin t,
 # 0..50 s every 0.1 s, noise N(0, 0.15^2), seed 0). Known J and G; the damping r in R = diag(0, r) is
-# learned with the GP hyperparameters by the exact marginal likelihood (one L-BFGS step = one epoch).
+# learned with the GP hyperparameters by the exact marginal likelihood, by the one recipe (model.recipe:
+# robust): Matern-5/2 time-GP derivatives with their joint error model (data.time_kernel), standardised units
+# kept on the model, the polynomial-H pre-fit start, the errors-in-variables noise with a first fit on a
+# thinned subset, then one L-BFGS step (one epoch) on all points. --model.init_args.recipe paper runs the GP-PHS
+# paper's recipe instead (SE time-GP derivatives, their variances as a fixed heteroscedastic noise).
 # At the end the fit summary (learned r with its standard error, kernel scalars, noise) is printed and,
 # for the simulated data, the known-system metrics (learned r vs 0.1, H RMSE on [-4, 4]^2, trajectory
 # MSE from [-3, 0], u = 0, 0..100 s); both are written to lightning_logs/magnet_exact/version_<k>/
@@ -28,7 +32,7 @@ model:
       J: [[0, 1], [-1, 0]]
       R: {diagonal: [0, 1.0], learnable: [false, true]}
       G: [[0], [1]]
-    derivative_noise: true
+    recipe: robust
     max_iter: 200
 data:
   path: null

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from phs_torch import ExactPHSModel, fit_exact
+from phs_torch.training import identify
 from phs_torch.errors import ConfigError
 from phs_torch.structure import build_structure
 from phs_torch.training import collapsed_bound, variational_elbo_loss
@@ -43,10 +44,9 @@ def datamodule():
     return dm
 
 
-@pytest.fixture(scope="module")
-def trained(tmp_path_factory, datamodule):
-    tmp = tmp_path_factory.mktemp("exact")
-    module = ExactPHSLightningModule(MAGNET)
+def _trained(tmp_path_factory, datamodule, recipe):
+    tmp = tmp_path_factory.mktemp(f"exact-{recipe}")
+    module = ExactPHSLightningModule(MAGNET, recipe=recipe)
     t = trainer(tmp)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -54,6 +54,17 @@ def trained(tmp_path_factory, datamodule):
     ckpt = tmp / "exact.ckpt"
     t.save_checkpoint(ckpt)
     return module, ckpt
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, datamodule):
+    """The one recipe (the default)."""
+    return _trained(tmp_path_factory, datamodule, "robust")
+
+
+@pytest.fixture(scope="module")
+def trained_paper(tmp_path_factory, datamodule):
+    return _trained(tmp_path_factory, datamodule, "paper")
 
 
 def predictions(module: PHSLightningModule) -> dict[str, torch.Tensor]:
@@ -65,9 +76,10 @@ def predictions(module: PHSLightningModule) -> dict[str, torch.Tensor]:
     return {"H": H, "H_var": H_var, "f": f, "f_var": f_var, "trajectory": traj}
 
 
-def test_lightning_training_is_the_direct_fit(trained, datamodule):
-    module, _ = trained
-    direct = ExactPHSModel.from_data(datamodule.train_data, build_structure(MAGNET))
+def test_lightning_training_is_the_direct_fit(trained_paper, datamodule):
+    """The paper recipe: the Lightning step is fit_exact on ExactPHSModel.from_data (SE time-GP derivatives)."""
+    module, _ = trained_paper
+    direct = ExactPHSModel.from_data(datamodule.training_data(), build_structure(MAGNET))
     fit_exact(direct)
     ours = dict(module.model.named_parameters())
     for name, p in direct.named_parameters():
@@ -79,17 +91,45 @@ def test_lightning_training_is_the_direct_fit(trained, datamodule):
     assert module.model.train_x.dtype == torch.float64
 
 
-def test_checkpoint_round_trip_is_bit_for_bit(trained):
-    module, ckpt = trained
+def test_the_one_recipe_in_lightning_is_identify(trained, datamodule):
+    """The Lightning step and the Python fit (identify) run the same step functions: the same parameters and the
+    same predictions in the data's units, to 1e-8 relative."""
+    module, _ = trained
+    tr = datamodule.trajectories
+    structure = build_structure(MAGNET)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ident = identify(torch.as_tensor(tr.t[0]), torch.as_tensor(tr.x[0]), structure, torch.as_tensor(tr.u[0]))
+    ours = dict(module.model.named_parameters())
+    theirs = dict(ident.model.named_parameters())
+    assert ours.keys() == theirs.keys() and ours
+    for name, p in theirs.items():
+        torch.testing.assert_close(ours[name], p, rtol=1e-8, atol=1e-12, msg=name)
+    r = float(module.structure.dissipation()[1, 1])
+    assert r == pytest.approx(float(structure.dissipation()[1, 1]), rel=1e-8) and 0.05 < r < 0.2  # (true 0.1)
+    x = torch.tensor([[-2.0, 1.0], [0.5, 0.3], [2.0, -1.0]], dtype=torch.float64)
+    torch.testing.assert_close(module.predict_hamiltonian(x), ident.hamiltonian(x), rtol=1e-8, atol=1e-10)
+    assert module.model.transform is not None and torch.equal(module.model.transform.mu, ident.standardisation.mu)
+    assert module.evaluations == ident.info["evaluations"]
+
+
+@pytest.mark.parametrize("which", ["trained", "trained_paper"])
+def test_checkpoint_round_trip_is_bit_for_bit(which, request):
+    module, ckpt = request.getfixturevalue(which)
     before = predictions(module)
     checkpoint = torch.load(ckpt, weights_only=True)
-    assert "train_x" in checkpoint["phs_torch"] and checkpoint["phs_torch"]["fixed_noise"] is not None
+    saved = checkpoint["phs_torch"]
+    assert "train_x" in saved
+    assert saved["fixed_noise" if which == "trained_paper" else "dense_noise"] is not None
+    assert (saved["transform"] is None) == (which == "trained_paper")
     for loaded in (load_phs_checkpoint(ckpt), ExactPHSLightningModule.load_from_checkpoint(ckpt, weights_only=True)):
         assert type(loaded) is ExactPHSLightningModule
         assert all(p.dtype == torch.float64 for p in loaded.parameters())
         assert loaded.model.train_x.dtype == torch.float64
         assert torch.equal(loaded.model.train_x, module.model.train_x)
         assert torch.equal(loaded.model.likelihood.noise_covar.noise, module.model.likelihood.noise_covar.noise)
+        if which == "trained":
+            assert torch.equal(loaded.model.likelihood.fixed_covariance, module.model.likelihood.fixed_covariance)
         after = predictions(loaded)
         for key in before:
             assert torch.equal(before[key], after[key]), key
@@ -113,7 +153,9 @@ def test_attach_without_a_trainer_and_errors(datamodule):
     module = ExactPHSLightningModule(MAGNET)
     with pytest.raises(RuntimeError, match="no model yet"):
         module.predict_hamiltonian(torch.zeros(1, 2))
-    module.attach(datamodule.train_data)
+    with pytest.raises(ConfigError, match="joint error model"):  # the one recipe needs the error model's data
+        ExactPHSLightningModule(MAGNET).attach(datamodule.training_data())
+    module.attach(datamodule.training_data(error_model=True))
     assert module.predict_hamiltonian(torch.zeros(3, 2, dtype=torch.float64)).shape == (3,)
     with pytest.raises(ConfigError, match="structure.n: is 3"):
         ExactPHSLightningModule({"n": 3}).attach(datamodule.train_data)

@@ -88,6 +88,12 @@ class PHSLightningModule(pl.LightningModule):
         ``converged`` (True/False, None when the optimizer has no such notion). Default: nothing."""
         return {}
 
+    @property
+    def needs_error_model(self) -> bool:
+        """Whether the model's training data must carry the derivatives' joint error model
+        (:attr:`~phs_torch.data.PHSData.joint`): the one recipe's modules say yes."""
+        return False
+
     # ------------------------------------------------------------------ building
     def new_structure(self) -> PHSStructure:
         """A fresh float64 :class:`PHSStructure` from the spec."""
@@ -118,7 +124,8 @@ class PHSLightningModule(pl.LightningModule):
         if self.model is not None:
             return
         datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
-        data = getattr(datamodule, "train_data", None)
+        training_data = getattr(datamodule, "training_data", None)
+        data = None if training_data is None else training_data(error_model=self.needs_error_model)
         if data is None:
             raise RuntimeError(
                 f"{type(self).__name__} builds its model from a PHSDataModule's `train_data`; pass "
@@ -174,8 +181,9 @@ class PHSLightningModule(pl.LightningModule):
 
     @property
     def structure(self) -> PHSStructure:
-        """The (learned) structure of the model."""
-        return self._require_model().structure
+        """The (learned) structure of the model, in the data's units (the user's own, also when the model works in
+        standardised units inside)."""
+        return self._require_model().data_structure
 
     def predict_hamiltonian(self, x: Any, return_var: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         """Posterior mean of H at ``x (M, n)`` (and variance); puts the model in eval mode."""

@@ -25,7 +25,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
 from ..data import PHSData, is_noise_scale, prepare_data, standardized
-from ..derivatives import estimate_derivatives, estimate_derivatives_windowed
+from ..derivatives import TIME_KERNELS, TimeKernel, estimate_derivatives, estimate_derivatives_windowed
 from ..errors import ConfigError
 from ..systems import MEASURED, KnownCase, get_case
 from ..trajectories import TrajectorySet, read_trajectory_file, trajectory_set
@@ -85,6 +85,12 @@ class PHSDataModule(pl.LightningDataModule):
         estimator: the derivative estimator, ``"exact"`` (:func:`~phs_torch.estimate_derivatives`) or
             ``"windowed"`` (:func:`~phs_torch.estimate_derivatives_windowed`, linear in N).
         estimator_options: its keyword arguments, e.g. ``{window: 128, overlap: 64, min_noise: 1.0e-10}``.
+        time_kernel: the time-GP kernel of the derivatives with their joint error model, for a model trained by
+            the one recipe (:func:`~phs_torch.derivatives.estimate_with_error_model`: ``"matern52"``, default,
+            ``"matern72"`` or ``"se"``); ``estimator`` is then not used.
+
+    The training data are estimated when first asked for (:meth:`training_data`): a model trained by the one
+    recipe asks for them with their error model in its ``setup``, the paper recipe's without.
     """
 
     def __init__(
@@ -107,6 +113,7 @@ class PHSDataModule(pl.LightningDataModule):
         standardize: bool = False,
         estimator: Literal["exact", "windowed"] = "exact",
         estimator_options: dict[str, Any] | None = None,
+        time_kernel: TimeKernel = "matern52",
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -114,6 +121,8 @@ class PHSDataModule(pl.LightningDataModule):
             raise ConfigError(f"data.order: must be 1 (states observed) or 2 (positions observed); got {order!r}")
         if standardize and order != 2:
             raise ConfigError("data.standardize: needs data.order: 2 (it keeps the structure of second-order states)")
+        if time_kernel not in TIME_KERNELS:
+            raise ConfigError(f"data.time_kernel: must be one of {list(TIME_KERNELS)}; got {time_kernel!r}")
         if estimator not in ESTIMATORS:
             raise ConfigError(f"data.estimator: must be one of {sorted(ESTIMATORS)}; got {estimator!r}")
         if states not in ("smoothed", "observed"):
@@ -134,7 +143,8 @@ class PHSDataModule(pl.LightningDataModule):
         if derivatives == "measured" and self.trajectories.dx is None:
             raise ConfigError(f"data.derivatives: 'measured' but {self.trajectories.source} has no `dx`")
         self.train_ids, self.val_ids = self._split(val_fraction, val_trajectories, split_seed)
-        self.train_data: PHSData | None = None
+        self._train_data: PHSData | None = None
+        self._prepared: dict[bool, PHSData] = {}  # the training data without / with the error model
         self.val_data: PHSData | None = None
         self.setup_seconds: float | None = None  # time of the derivative estimation
 
@@ -208,7 +218,7 @@ class PHSDataModule(pl.LightningDataModule):
         return self.trajectories.m
 
     # ------------------------------------------------------------------ derivative estimation
-    def _prepare(self, ids: list[int], train: bool = True) -> PHSData:
+    def _prepare(self, ids: list[int], train: bool = True, error_model: bool = False) -> PHSData:
         tr = self.trajectories
         sub = tr.select([tr.ids.index(i) for i in ids])
         as_t = lambda values: None if values is None else [torch.as_tensor(v, dtype=torch.float64) for v in values]  # noqa: E731
@@ -228,23 +238,44 @@ class PHSDataModule(pl.LightningDataModule):
                 noise_scale=hp.noise_scale,
                 estimator=estimator,
                 order=hp.order,
+                error_model=hp.time_kernel if error_model else None,
             )
         except (ValueError, TypeError) as err:
             raise ConfigError(f"{tr.source}: {err}") from err
         if not hp.standardize:
             return data
         # validation data in the training data's units
-        return standardized(data, None if train or self.train_data is None else self.train_data.units)
+        return standardized(data, None if train or self._train_data is None else self._train_data.units)
+
+    def training_data(self, error_model: bool = False) -> PHSData:
+        """The training data, estimated once: with ``error_model`` the derivatives' joint error model
+        (:attr:`~phs_torch.data.PHSData.joint`; first-order data) as the one recipe needs it."""
+        data = self._prepared.get(error_model)
+        if data is None:
+            if error_model and self.hparams.order != 1:
+                raise ConfigError("data.order: the one recipe (model.recipe: robust) needs first-order data (order: 1); "
+                                  "use model.recipe: paper for position-only data")
+            start = time.perf_counter()
+            data = self._prepared[error_model] = self._prepare(self.train_ids, error_model=error_model)
+            self.setup_seconds = (self.setup_seconds or 0.0) + time.perf_counter() - start
+        self._train_data = data  # what the loaders serve: the data the model asked for last
+        return data
+
+    @property
+    def train_data(self) -> PHSData:
+        """The training data the model asked for last (:meth:`training_data`; estimated without the error model when
+        none has asked yet)."""
+        return self._train_data if self._train_data is not None else self.training_data()
 
     def setup(self, stage: str | None = None) -> None:
-        """Estimate the derivatives of the training (and validation) trajectories, once."""
-        start = time.perf_counter()
-        if self.train_data is None:
-            self.train_data = self._prepare(self.train_ids)
+        """Estimate the derivatives of the validation trajectories, once (the training data are estimated when a
+        model first asks for them, :meth:`training_data`, or by the loaders)."""
         if self.val_ids and self.val_data is None:
+            if self.hparams.standardize:
+                self.training_data()  # the validation data are given in the training data's units
+            start = time.perf_counter()
             self.val_data = self._prepare(self.val_ids, train=False)
-        if self.setup_seconds is None:
-            self.setup_seconds = time.perf_counter() - start
+            self.setup_seconds = (self.setup_seconds or 0.0) + time.perf_counter() - start
 
     # ------------------------------------------------------------------ loaders
     def _loader(self, data: PHSData, train: bool) -> DataLoader:
@@ -257,10 +288,9 @@ class PHSDataModule(pl.LightningDataModule):
         return DataLoader(points, batch_size=bs, sampler=sampler, num_workers=self.hparams.num_workers)
 
     def _need(self) -> PHSData:
-        if self.train_data is None:
+        if self.val_ids and self.val_data is None:
             self.setup()
-        assert self.train_data is not None
-        return self.train_data
+        return self.training_data()
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self._need(), train=True)

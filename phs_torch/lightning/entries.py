@@ -43,7 +43,7 @@ class LearnedEntry:
 def learned_entries(model: nn.Module) -> tuple[list[LearnedEntry], list[str], list[str]]:
     """The learned entries of ``model.structure``, warnings (entries at a bound, a Laplace approximation
     that failed) and notes (standard errors not defined for the model, state-dependent parts not listed)."""
-    structure: PHSStructure = model.structure  # type: ignore[assignment]
+    structure: PHSStructure = getattr(model, "data_structure", model.structure)  # (the user's, in the data's units)
     warnings: list[str] = []
     notes: list[str] = []
     with torch.enable_grad():

@@ -1,24 +1,33 @@
-r"""``ExactPHSLightningModule``: the exact GP-PHS model trained full-batch with L-BFGS.
+r"""``ExactPHSLightningModule``: the exact GP-PHS model trained full-batch with L-BFGS, by the one recipe.
 
-One training step is one ``torch.optim.LBFGS.step`` of up to ``max_iter`` iterations (strong-Wolfe
-line search) on the negative exact marginal log likelihood per observation: the step of
-:func:`phs_torch.training.fit_exact`, from the same loss (:func:`~phs_torch.training.exact_mll_loss`)
-and the same optimizer settings (:func:`~phs_torch.training.lbfgs`). The module optimizes manually
-(Lightning's ``automatic_optimization = False``): its training step passes the closure to the
-Lightning-wrapped optimizer once, so that the L-BFGS state is checkpointed, ``global_step`` counts
-L-BFGS steps, and a progress bar over the loss evaluations (with the loss) runs while the step does
-(shown when ``trainer.enable_progress_bar`` is true). One epoch is one step (the loader yields the
-whole data set as one batch); more epochs continue from the optimizer's state.
+``recipe="robust"`` (default) runs the steps of :mod:`phs_torch.training.recipe`, the functions
+:func:`~phs_torch.training.identify` runs: the data module estimates the derivatives with their joint error model
+(``data.time_kernel``), :meth:`build_model` standardises the problem (the model keeps the units transform, so it
+predicts in the data's units), starts the learnable entries at the polynomial-H pre-fit (warning about entries
+the data do not identify) and builds the model with the errors-in-variables noise; :meth:`initial_fit` runs the
+first fit on a thinned subset (:func:`~phs_torch.training.coarse_fit`) and sets the noise's Jacobian and the
+start of the fit on all rows; the training steps fit all rows; at the end of ``fit`` the bound and
+disagreement checks warn. ``recipe="paper"`` is the GP-PHS paper's recipe (Beckers et al., 2022): SE time-GP
+derivatives with their variances as a fixed heteroscedastic noise, the data's own units.
 
-The training data (states, targets :math:`\dot x - G u` and the fixed derivative noise) are not
-in ``state_dict`` (gpytorch's ``ExactGP`` keeps them as plain attributes, and
-``FixedGaussianNoise.noise`` is no buffer either): they travel in the checkpoint, and
-:func:`~phs_torch.lightning.load_phs_checkpoint` restores a module that predicts bit for bit what the
-saved one predicted.
+One training step is one ``torch.optim.LBFGS.step`` of up to ``max_iter`` iterations (strong-Wolfe line
+search) on the negative exact marginal log likelihood per observation, with the closure of
+:func:`~phs_torch.training.fit_exact` (:func:`~phs_torch.training.marginal_closure`) and its optimizer settings
+(:func:`~phs_torch.training.lbfgs`). The module optimizes manually (Lightning's ``automatic_optimization =
+False``): its training step passes the closure to the Lightning-wrapped optimizer once, so that the L-BFGS state
+is checkpointed, ``global_step`` counts L-BFGS steps, and a progress bar over the loss evaluations (with the
+loss) runs while the step does (shown when ``trainer.enable_progress_bar`` is true). One epoch is one step (the
+loader yields the whole data set as one batch); more epochs continue from the optimizer's state.
+
+The training data (states, targets :math:`\dot x - G u`, the fixed noise and the units transform) are not all
+in ``state_dict`` (gpytorch's ``ExactGP`` keeps them as plain attributes): they travel in the checkpoint, and
+:func:`~phs_torch.lightning.load_phs_checkpoint` restores a module that predicts bit for bit what the saved one
+predicted.
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from typing import Any, Literal
 
@@ -29,11 +38,26 @@ from torch import Tensor
 from ..data import PHSData
 from ..errors import ConfigError
 from ..models import ExactPHSModel
-from ..training import exact_mll_loss, lbfgs, prefit_start
+from ..training import (
+    NOISE_MODELS,
+    coarse_fit,
+    entry_disagreements,
+    entry_values,
+    exact_mll_loss,
+    lbfgs,
+    marginal_closure,
+    prefit_start,
+    recipe_model,
+    standardised_problem,
+    start_entries,
+    warn_at_bounds,
+)
 from .base import PHSLightningModule
 from .progress import EvaluationBar
 
 __all__ = ["ExactPHSLightningModule"]
+
+Recipe = Literal["robust", "paper"]
 
 
 class ExactPHSLightningModule(PHSLightningModule):
@@ -41,13 +65,18 @@ class ExactPHSLightningModule(PHSLightningModule):
 
     Args:
         structure: the structure spec ``{n, J, R, G}`` (:mod:`phs_torch.structure.spec`).
-        derivative_noise: use the derivative estimator's variances as fixed heteroscedastic noise
-            (plus a learned homoscedastic part with ``learn_additional_noise``); else one learned
-            i.i.d. noise.
-        learn_additional_noise: see ``derivative_noise``.
-        lr, max_iter, tolerance, history_size: L-BFGS settings (those of :func:`fit_exact`).
-        start: ``"prefit"`` (default: the polynomial-H pre-fit of the training data, as :func:`fit_exact`)
-            or ``"given"`` (the structure spec's values).
+        recipe: ``"robust"`` (default, the one recipe: see the module doc) or ``"paper"``.
+        lr, max_iter, tolerance, history_size: L-BFGS settings (those of :func:`fit_exact`); ``max_iter`` and
+            ``tolerance`` also for the robust recipe's first fit.
+        start: ``"prefit"`` (default: the polynomial-H pre-fit of the training data) or ``"given"`` (the
+            structure spec's values; the robust recipe still runs the pre-fit for its warnings and Jacobian).
+        noise: the robust recipe's noise model, ``"errors_in_variables"`` (default), ``"derivatives"`` or
+            ``"diagonal"`` (:func:`~phs_torch.training.identify`).
+        coarse_points, degree, warn_rel_std, disagreement: the robust recipe's first-fit rows, pre-fit degree,
+            identifiability threshold and disagreement factor (:func:`~phs_torch.training.identify`).
+        derivative_noise, learn_additional_noise: the paper recipe's noise: the derivative estimator's
+            variances as fixed heteroscedastic noise (plus a learned homoscedastic part with
+            ``learn_additional_noise``); else one learned i.i.d. noise.
     """
 
     model: ExactPHSModel | None
@@ -55,6 +84,7 @@ class ExactPHSLightningModule(PHSLightningModule):
     def __init__(
         self,
         structure: dict[str, Any],
+        recipe: Recipe = "robust",
         derivative_noise: bool = True,
         learn_additional_noise: bool = True,
         lr: float = 1.0,
@@ -62,29 +92,80 @@ class ExactPHSLightningModule(PHSLightningModule):
         tolerance: float = 1e-9,
         history_size: int = 50,
         start: Literal["given", "prefit"] = "prefit",
+        noise: Literal["errors_in_variables", "derivatives", "diagonal"] = "errors_in_variables",
+        coarse_points: int = 150,
+        degree: int = 4,
+        warn_rel_std: float = 0.25,
+        disagreement: float = 3.0,
     ) -> None:
         super().__init__(structure)
+        if recipe not in ("robust", "paper"):
+            raise ConfigError(f"model.recipe: must be 'robust' (the one recipe) or 'paper'; got {recipe!r}")
         if start not in ("given", "prefit"):
             raise ConfigError(f"model.start: must be 'given' or 'prefit'; got {start!r}")
+        if noise not in NOISE_MODELS:
+            raise ConfigError(f"model.noise: must be one of {list(NOISE_MODELS)}; got {noise!r}")
         if max_iter < 1:
             raise ConfigError(f"model.max_iter: must be a positive int; got {max_iter}")
+        if coarse_points < 10:
+            raise ConfigError(f"model.coarse_points: must be an int >= 10; got {coarse_points}")
         if lr <= 0:
             raise ConfigError(f"model.lr: must be positive; got {lr}")
         self.save_hyperparameters()
         self.automatic_optimization = False  # one L-BFGS step per epoch, driven by training_step
         self.evaluations = 0
+        self.fit_warnings: list[str] = []
+        self._recipe_state: dict[str, Any] | None = None  # the robust recipe's problem, pre-fit Jacobian and values
+
+    @property
+    def recipe(self) -> Recipe:
+        return self.hparams.recipe
+
+    @property
+    def needs_error_model(self) -> bool:
+        return self.recipe == "robust"
 
     # ------------------------------------------------------------------ model
     def build_model(self, data: PHSData) -> ExactPHSModel:
-        model = ExactPHSModel.from_data(
-            data,
-            self.new_structure(),
-            derivative_noise=self.hparams.derivative_noise,
-            learn_additional_noise=self.hparams.learn_additional_noise,
-        )
-        if self.hparams.get("start", "prefit") == "prefit":
-            prefit_start(model)
-        return model
+        hp = self.hparams
+        structure = self.new_structure()
+        if self.recipe == "paper":
+            model = ExactPHSModel.from_data(data, structure, derivative_noise=hp.derivative_noise,
+                                            learn_additional_noise=hp.learn_additional_noise)
+            if hp.get("start", "prefit") == "prefit":
+                prefit_start(model)
+            return model
+        if data.units is not None:
+            raise ConfigError("data.standardize: the one recipe standardises its problem itself; set it to false")
+        if data.joint is None and any(data.estimate.hyperparameters):  # estimated derivatives without their error model
+            raise ConfigError("data: the one recipe (model.recipe: robust) needs the derivatives' joint error model: "
+                              "PHSDataModule.training_data(error_model=True), or prepare_data(..., "
+                              "error_model='matern52'); or set model.recipe: paper")
+        problem = standardised_problem(data.estimate, data.joint, data.u, structure, hp.noise)
+        prefit = start_entries(problem, structure, degree=hp.degree, warn_rel_std=hp.warn_rel_std, start=hp.start)
+        for message in prefit.warnings:
+            warnings.warn(message, UserWarning, stacklevel=2)
+        self._recipe_state = {"problem": problem, "jacobian": prefit.jacobian, "prefit": entry_values(structure)}
+        self.fit_warnings = list(prefit.warnings)
+        return recipe_model(problem, structure, prefit.jacobian)
+
+    def initial_fit(self, data: PHSData) -> None:
+        """The robust recipe's first fit on a thinned subset: its values start the training steps, its vector
+        field's Jacobian enters the noise (nothing for the paper recipe)."""
+        if self.recipe != "robust" or self._recipe_state is None:
+            return
+        hp, model, recipe = self.hparams, self._require_model(), self._recipe_state
+        problem = recipe["problem"]
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            state, jacobian, evaluations = coarse_fit(problem, model.data_structure, recipe["jacobian"],
+                                                      coarse_points=hp.coarse_points, max_iter=hp.max_iter,
+                                                      tolerance=hp.tolerance)
+        for w in caught:  # (the first fit's own warnings, e.g. an unmoved loss, are the recipe's)
+            warnings.warn(str(w.message), UserWarning, stacklevel=2)
+        model.likelihood.set_covariance(problem.noise_covariance(jacobian))
+        model.load_state_dict(state, strict=False)
+        self.evaluations += evaluations
 
     def checkpoint_payload(self) -> dict[str, Any]:
         return self._require_model().training_payload()
@@ -97,11 +178,12 @@ class ExactPHSLightningModule(PHSLightningModule):
         try:
             model = ExactPHSModel.from_payload(payload, self.new_structure(),
                                                learn_additional_noise=self.hparams.learn_additional_noise)
-        except ValueError as err:
+        except (ValueError, KeyError, TypeError) as err:
             raise ConfigError(f"checkpoint: {err}") from err
         if self.model is not None:
             model.to(next(self.model.parameters()))
         self.model = model
+        self._recipe_state = None
 
     # ------------------------------------------------------------------ training
     def setup(self, stage: str) -> None:
@@ -133,16 +215,11 @@ class ExactPHSLightningModule(PHSLightningModule):
         max_eval = lbfgs_state.defaults["max_eval"]
         bar = EvaluationBar(max_eval, f"L-BFGS step {self.current_epoch + 1}", enabled=self._progress_enabled())
 
-        def closure() -> Tensor:
-            optimizer.zero_grad()
-            loss = exact_mll_loss(model)
-            if not torch.isfinite(loss):
-                raise FloatingPointError("the marginal likelihood became non-finite; check the data scale")
-            self.manual_backward(loss)
+        def record(loss: Tensor) -> None:
             self.evaluations += 1
             bar.update(float(loss.detach()))
-            return loss
 
+        closure = marginal_closure(model, optimizer.zero_grad, self.manual_backward, exact_mll_loss, record)
         state = lbfgs_state.state[lbfgs_state.param_groups[0]["params"][0]]
         before = int(state.get("n_iter", 0))  # torch's L-BFGS counts iterations over all its steps
         try:
@@ -162,10 +239,27 @@ class ExactPHSLightningModule(PHSLightningModule):
         self.log_dict({k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}, sync_dist=True)
         self.log("loss", torch.tensor(loss, dtype=torch.float64), prog_bar=True, logger=False, sync_dist=True)
 
+    def on_fit_end(self) -> None:
+        """The robust recipe's checks (step 5): entries at a bound, entries the GP fit moved far from the pre-fit."""
+        if self.recipe != "robust" or self.model is None:
+            return
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            warn_at_bounds(self.model.structure)
+        messages = [str(w.message) for w in caught]
+        if self._recipe_state is not None:
+            messages += entry_disagreements(self.model.data_structure, self._recipe_state["prefit"],
+                                            self.hparams.disagreement)
+        for message in messages:
+            if self._trainer is None or self.trainer.is_global_zero:
+                warnings.warn(message, UserWarning, stacklevel=2)
+        self.fit_warnings = list(dict.fromkeys(self.fit_warnings + messages))
+
     def fit_record(self) -> dict[str, Any]:
         """What the training did: the final loss (negative log marginal likelihood per observation),
-        loss evaluations (in this process), L-BFGS iterations (all steps, also those before a restore)
-        and whether the last step stopped before its iteration and evaluation budget (``converged``)."""
+        loss evaluations (in this process, the robust recipe's first fit included), L-BFGS iterations (all steps,
+        also those before a restore) and whether the last step stopped before its iteration and evaluation budget
+        (``converged``)."""
         return {
             "objective": "negative log marginal likelihood per observation",
             "loss": getattr(self, "final_loss", None),
@@ -173,4 +267,5 @@ class ExactPHSLightningModule(PHSLightningModule):
             "iterations": getattr(self, "iterations", None),
             "converged": getattr(self, "converged", None),
             "optimizer": "L-BFGS",
+            "recipe": self.recipe,
         }

@@ -123,6 +123,7 @@ def fit_summary(module: PHSLightningModule, datamodule: Any = None, seconds: flo
     model = module._eval_model()
     values = module.learned_values()
     entries, warnings, notes = learned_entries(model)
+    warnings = list(dict.fromkeys(list(getattr(module, "fit_warnings", [])) + warnings))  # (the recipe's checks first)
     record = module.fit_record()
     if record.get("converged") is False:
         warnings.append(f"{record.get('optimizer', 'the optimizer')} stopped at its iteration/evaluation budget, not "

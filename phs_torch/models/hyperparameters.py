@@ -12,19 +12,24 @@ __all__ = ["hyperparameter_values"]
 
 
 def hyperparameter_values(model: nn.Module) -> dict[str, float]:
-    """The diagonal of a constant R (``R_ii``, indices from 1 like the fit summary's ``R[i,i]``), the signal variance (``outputscale``), the lengthscales
-    (``lengthscale_i``) and the learned homoscedastic noise (``noise``) of an exact or variational model."""
+    """The diagonal of a constant R (``R_ii``, indices from 1 like the fit summary's ``R[i,i]``), the signal variance
+    (``outputscale``), the lengthscales (``lengthscale_i``) and the learned homoscedastic noise (``noise``) of an exact
+    or variational model, in the data's units (a model with a units transform: R, the signal variance and the
+    lengthscales of H mapped back; the noise variance is per standardised derivative, the scale it acts on)."""
     out: dict[str, float] = {}
+    tf = getattr(model, "transform", None)
     with torch.no_grad():
         R = model.structure.dissipation()
         if R.dim() == 2:
+            R = R if tf is None else tf.data_matrix(R)
             for i in range(R.shape[0]):
                 out[f"R_{i + 1}{i + 1}"] = float(R[i, i])
         scale, inner = unwrap_scale(model.covar_module.base_kernel)
         if scale is not None:
-            out["outputscale"] = float(scale.outputscale)
+            out["outputscale"] = float(scale.outputscale) * (1.0 if tf is None else float(tf.c) ** 2)
         if getattr(inner, "has_lengthscale", False):
-            for i, v in enumerate(inner.lengthscale.reshape(-1).tolist()):
+            ell = inner.lengthscale.reshape(-1)
+            for i, v in enumerate((ell if tf is None else ell * tf.D.to(ell)).tolist()):
                 out[f"lengthscale_{i}"] = v
         noise = learned_noise_covar(model.likelihood)
         if noise is not None:

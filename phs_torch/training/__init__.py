@@ -12,7 +12,7 @@ from .collapsed import (
     fit_collapsed,
     set_optimal_variational_distribution,
 )
-from .exact import exact_mll_loss, fit_exact
+from .exact import exact_mll_loss, fit_exact, marginal_closure
 from .identify import Identification, identify
 from .laplace import StructurePosterior, entry_standard_errors, laplace_structure
 from .lbfgs import lbfgs
@@ -24,6 +24,16 @@ from .optimizers import (
     variational_optimizers,
 )
 from .prefit import PrefitResult, prefit_start, prefit_structure, structure_parameters
+from .recipe import (
+    NOISE_MODELS,
+    RecipeProblem,
+    coarse_fit,
+    entry_disagreements,
+    entry_values,
+    recipe_model,
+    standardised_problem,
+    start_entries,
+)
 from .results import FitResult, VariationalFitResult
 from .storage import (
     IDENTIFICATION_FORMAT,
@@ -35,6 +45,8 @@ from .storage import (
 from .variational import fit_variational, variational_elbo_loss
 
 __all__ = [
+    "NOISE_MODELS",
+    "RecipeProblem",
     "AT_BOUND_RTOL",
     "IDENTIFICATION_FORMAT",
     "VARIATIONAL_DEFAULTS",
@@ -50,10 +62,13 @@ __all__ = [
     "basis_marginal_loss",
     "best_of_starts",
     "boundary_messages",
+    "coarse_fit",
     "collapsed_bound",
     "collapsed_warm_start",
     "condition_on_basis",
+    "entry_disagreements",
     "entry_standard_errors",
+    "entry_values",
     "exact_mll_loss",
     "fit_collapsed",
     "fit_exact",
@@ -61,13 +76,17 @@ __all__ = [
     "identify",
     "laplace_structure",
     "lbfgs",
+    "marginal_closure",
     "load_identification",
     "prefit_start",
     "prefit_structure",
     "read_identification_file",
+    "recipe_model",
     "save_identification",
     "set_optimal_variational_distribution",
     "split_variational_parameters",
+    "standardised_problem",
+    "start_entries",
     "structure_parameters",
     "variational_elbo_loss",
     "variational_optimizers",

@@ -32,7 +32,7 @@ from .multistart import best_of_starts
 from .prefit import prefit_start
 from .results import FitResult, restore_best_point, warn_if_unmoved
 
-__all__ = ["exact_mll_loss", "fit_exact"]
+__all__ = ["exact_mll_loss", "fit_exact", "marginal_closure"]
 
 
 def exact_mll_loss(model: ExactPHSModel, mll: gpytorch.mlls.ExactMarginalLogLikelihood | None = None, *,
@@ -50,6 +50,32 @@ def exact_mll_loss(model: ExactPHSModel, mll: gpytorch.mlls.ExactMarginalLogLike
     with exact_computations():
         output = model(*model.train_inputs)
         return -mll(output, model.train_targets)
+
+
+def marginal_closure(model: ExactPHSModel, zero_grad: Callable[[], None], backward: Callable[[Tensor], None],
+                     loss_of: Callable[[ExactPHSModel], Tensor] = exact_mll_loss,
+                     record: Callable[[Tensor], None] | None = None) -> Callable[[], Tensor]:
+    """The optimizer closure of an exact fit (one for :func:`fit_exact` and the Lightning module): zero the
+    gradients, evaluate ``loss_of(model)`` (non-finite losses and kernel matrices that lose positive
+    definiteness become a ``FloatingPointError`` that says so, not a gpytorch stack trace), ``backward`` it,
+    ``record`` it, return it."""
+
+    def closure() -> Tensor:
+        zero_grad()
+        try:
+            loss = loss_of(model)
+        except (NanError, FloatingPointError) as err:  # NaN hyperparameters or kernel entries
+            raise FloatingPointError("the marginal likelihood became non-finite (NaN kernel matrix); check the data scale") from err
+        except NotPSDError as err:  # K_y lost positive definiteness (e.g. a noise driven to its floor)
+            raise FloatingPointError("the training covariance K_y is not positive definite even with jitter") from err
+        if not torch.isfinite(loss):
+            raise FloatingPointError("the marginal likelihood became non-finite; check the data scale")
+        backward(loss)
+        if record is not None:
+            record(loss)
+        return loss
+
+    return closure
 
 
 def fit_exact(
@@ -116,23 +142,14 @@ def fit_exact(
     best: list[Tensor] = []  # the parameters of the lowest loss evaluated so far
     start = time.perf_counter()
 
-    def closure() -> Tensor:
-        opt.zero_grad()
-        try:
-            loss = loss_of(model)
-        except (NanError, FloatingPointError) as err:  # NaN hyperparameters or kernel entries: not a gpytorch stack trace
-            raise FloatingPointError("the marginal likelihood became non-finite (NaN kernel matrix); check the data scale") from err
-        except NotPSDError as err:  # K_y lost positive definiteness (e.g. a noise driven to its floor)
-            raise FloatingPointError("the training covariance K_y is not positive definite even with jitter") from err
-        if not torch.isfinite(loss):
-            raise FloatingPointError("the marginal likelihood became non-finite; check the data scale")
-        loss.backward()
+    def record(loss: Tensor) -> None:
         losses.append(float(loss.detach()))
         if losses[-1] <= min(losses):
             best[:] = [p.detach().clone() for p in params]
         if progress is not None:
             progress(len(losses), losses[-1])
-        return loss
+
+    closure = marginal_closure(model, lambda: opt.zero_grad(), lambda loss: loss.backward(), loss_of, record)
 
     try:
         if optimizer == "lbfgs":
