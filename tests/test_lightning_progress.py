@@ -34,7 +34,8 @@ def test_lbfgs_bar_counts_the_evaluations(tmp_path, capsys, enabled):
         assert "L-BFGS" not in out
         return
     final = re.findall(r"L-BFGS step 1: 100%\|[^|]*\| (\d+)/(\d+) \[[^]]*loss=([-\d.e]+)\]", out)
-    assert final and final[-1][0] == final[-1][1] == str(module.evaluations)
+    assert module.first_fit_evaluations > 3  # the one recipe's first fit (on a thinned subset) is not the step's
+    assert final and final[-1][0] == final[-1][1] == str(module.evaluations - module.first_fit_evaluations)
     assert float(final[-1][2]) == pytest.approx(module.final_loss, rel=1e-5)
 
 

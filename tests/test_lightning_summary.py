@@ -63,7 +63,7 @@ def test_standard_errors_equal_the_inverse_hessian_in_the_entries(fitted):
     assert 0.05 < r < 0.2 and 0.5 < g < 2.5  # the magnet: r = 0.1, G[2,1] = 1 (a weak input: g is loosely determined)
     # independent: central differences of the total negative log marginal likelihood in (r, g)
     def nll(dr: float, dg: float) -> float:
-        _set(model.structure, r + dr, g + dg)
+        _set(model.data_structure, r + dr, g + dg)
         with torch.no_grad():
             return float(exact_mll_loss(model.train())) * model.train_targets.numel()
 
@@ -120,7 +120,7 @@ def test_an_entry_at_its_bound_is_reported():
     spec = {**SPEC, "R": {"diagonal": [0.5, 1.0], "learnable": [True, True]}, "G": [[0], [1]]}
     dm = PHSDataModule(source="magnet", source_options=SOURCE)
     dm.setup()
-    module = ExactPHSLightningModule(spec, max_iter=300).attach(dm.train_data)
+    module = ExactPHSLightningModule(spec, recipe="paper", max_iter=300).attach(dm.train_data)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         fit_exact(module.model, max_iter=300)

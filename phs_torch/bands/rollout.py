@@ -195,7 +195,7 @@ def sample_rollout(
     forcing = None if process_noise is None else _process_noise(process_noise, t, S, x0.shape[0], n)
     tf = samples.transform
     if tf is not None:  # integrate in the model's units and time (the tolerances mean the same in any units)
-        samples, x0, data_t, t = samples.in_model_units(), tf.states(x0), t, tf.time(t)
+        samples, data_x0, x0, data_t, t = samples.in_model_units(), x0, tf.states(x0), t, tf.time(t)
         u = model_time_signal(u, samples.structure.m, tf.T)
         options = model_time_options(options, tf.T)
         if forcing is not None:
@@ -215,6 +215,7 @@ def sample_rollout(
             H = samples.evaluate(traj.movedim(1, 0)).movedim(0, 1) if energy == "evaluate" else None
     if tf is not None:
         t, traj, H = data_t, tf.data_states(traj), None if H is None else tf.data_energy(H)
+        traj[0] = data_x0  # the initial states as given (not through the units' round trip)
     return TrajectoryBands.from_trajectories(t, traj, H, levels)
 
 

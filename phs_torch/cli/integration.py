@@ -21,7 +21,7 @@ from torch import Tensor
 
 from ..bands import sample_rollout
 from ..derivatives import SecondOrderUnits
-from ..dynamics import InputSignal, as_input_signal, rollout
+from ..dynamics import InputSignal, as_input_signal
 from ..errors import ConfigError
 from ..lightning import (
     CHECKPOINT_KEY,
@@ -170,10 +170,11 @@ def integrate(
     ref = next(model.parameters())
     x0, t = x0.to(ref), t.to(ref)
     t0, t1 = float(t[0]), float(t[-1])
-    bar = TimeBar(t0, t1, "mean model", enabled=progress)
+    tf = getattr(model, "transform", None)  # a model in standardised units integrates in its own time
+    scale = 1.0 if tf is None else float(tf.T)
+    bar = TimeBar(t0 / scale, t1 / scale, "mean model", enabled=progress)
     try:
-        with torch.no_grad():
-            mean = rollout(bar.field(model.vector_field(u)), x0, t, n=model.n, **solver)
+        mean = model.rollout(x0, t, u, field_hook=bar.field, **solver)
     finally:
         bar.close()
     if num_samples == 0:

@@ -256,7 +256,8 @@ class PHSDataModule(pl.LightningDataModule):
                 raise ConfigError("data.order: the one recipe (model.recipe: robust) needs first-order data (order: 1); "
                                   "use model.recipe: paper for position-only data")
             start = time.perf_counter()
-            data = self._prepared[error_model] = self._prepare(self.train_ids, error_model=error_model)
+            with torch.inference_mode(False), torch.enable_grad():  # (a loader asked under Lightning's inference mode)
+                data = self._prepared[error_model] = self._prepare(self.train_ids, error_model=error_model)
             self.setup_seconds = (self.setup_seconds or 0.0) + time.perf_counter() - start
         self._train_data = data  # what the loaders serve: the data the model asked for last
         return data
@@ -274,7 +275,8 @@ class PHSDataModule(pl.LightningDataModule):
             if self.hparams.standardize:
                 self.training_data()  # the validation data are given in the training data's units
             start = time.perf_counter()
-            self.val_data = self._prepare(self.val_ids, train=False)
+            with torch.inference_mode(False), torch.enable_grad():
+                self.val_data = self._prepare(self.val_ids, train=False)
             self.setup_seconds = (self.setup_seconds or 0.0) + time.perf_counter() - start
 
     # ------------------------------------------------------------------ loaders
@@ -290,7 +292,7 @@ class PHSDataModule(pl.LightningDataModule):
     def _need(self) -> PHSData:
         if self.val_ids and self.val_data is None:
             self.setup()
-        return self.training_data()
+        return self.train_data
 
     def train_dataloader(self) -> DataLoader:
         return self._loader(self._need(), train=True)

@@ -113,7 +113,8 @@ class ExactPHSLightningModule(PHSLightningModule):
             raise ConfigError(f"model.lr: must be positive; got {lr}")
         self.save_hyperparameters()
         self.automatic_optimization = False  # one L-BFGS step per epoch, driven by training_step
-        self.evaluations = 0
+        self.evaluations = 0  # loss evaluations in this process: the first fit's and the training steps'
+        self.first_fit_evaluations = 0
         self.fit_warnings: list[str] = []
         self._recipe_state: dict[str, Any] | None = None  # the robust recipe's problem, pre-fit Jacobian and values
 
@@ -166,6 +167,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         model.likelihood.set_covariance(problem.noise_covariance(jacobian))
         model.load_state_dict(state, strict=False)
         self.evaluations += evaluations
+        self.first_fit_evaluations = evaluations
 
     def checkpoint_payload(self) -> dict[str, Any]:
         return self._require_model().training_payload()

@@ -313,19 +313,22 @@ class PHSPredictive:
         self._check_eval()
         return PHSVectorField(_MeanDrift(self), self.data_structure, u)
 
-    def rollout(self, x0: Any, t: Any, u: InputSignal = None, **odeint_kwargs: Any) -> Tensor:
+    def rollout(self, x0: Any, t: Any, u: InputSignal = None, *, field_hook: Callable[[nn.Module], nn.Module] | None = None,
+                **odeint_kwargs: Any) -> Tensor:
         """Trajectories of the posterior-mean model from ``x0 (B, n)`` (or ``(n,)``) on ``t (T,)``:
         ``(T, B, n)`` (or ``(T, n)``). ``odeint_kwargs``: ``method``, ``rtol``, ``atol``, ``options``.
 
         With a units transform the integration runs in the model's standardised states and time (so that the
-        solver's tolerances mean the same in any units) and the trajectories are returned in the data's."""
+        solver's tolerances mean the same in any units) and the trajectories are returned in the data's.
+        ``field_hook``: wraps the integrated vector field (e.g. a progress report; it sees the model's time)."""
         self._check_eval()
         ref = self._reference
         x0 = as_tensor(x0, "x0", dtype=ref.dtype, device=ref.device)
         tf = self.transform
+        hook = field_hook if field_hook is not None else (lambda field: field)
         with torch.no_grad():
             if tf is None:
-                return rollout(self.vector_field(u), x0, t, n=self.n, **odeint_kwargs)
+                return rollout(hook(self.vector_field(u)), x0, t, n=self.n, **odeint_kwargs)
             if x0.dim() == 0 or x0.shape[-1] != self.n:
                 raise ValueError(f"`x0` must have shape (..., {self.n}); got shape {tuple(x0.shape)}")
             t = as_tensor(t, "t", dtype=ref.dtype, device=ref.device)
@@ -333,4 +336,6 @@ class PHSPredictive:
                                    model_time_signal(u, self.structure.m, tf.T))
             if "options" in odeint_kwargs:
                 odeint_kwargs = {**odeint_kwargs, "options": model_time_options(odeint_kwargs["options"], tf.T)}
-            return tf.data_states(rollout(field, tf.states(x0), tf.time(t), n=self.n, **odeint_kwargs))
+            out = tf.data_states(rollout(hook(field), tf.states(x0), tf.time(t), n=self.n, **odeint_kwargs))
+            out[0] = x0  # the initial state as given (not through the units' round trip)
+            return out
