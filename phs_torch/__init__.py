@@ -1,10 +1,12 @@
 """phs_torch: Gaussian-process port-Hamiltonian systems (GP-PHS) on PyTorch and GPyTorch.
 
 Learn the Hamiltonian H of dx/dt = (J - R) grad H(x) + G(x) u from trajectories with a GP prior on
-H, so that every prediction is a physically valid port-Hamiltonian system.
+H, so that every prediction is a physically valid port-Hamiltonian system. The recommended path is
+:func:`identify` (the one recipe, :mod:`phs_torch.training.recipe`), whose model predicts, samples and rolls
+out in the data's units.
 """
 
-from .bands import TrajectoryBands, sample_rollout
+from .bands import TrajectoryBands, sample_identified, sample_rollout
 from .data import PHSData, as_dataset, prepare_data
 from .derivatives import (
     DerivativeEstimate,
@@ -26,9 +28,12 @@ from .structure import (
     InputMatrix,
     PHSStructure,
     SkewSymmetricMatrix,
+    Standardisation,
+    build_structure,
 )
 from .training import (
     FitResult,
+    Identification,
     StructurePosterior,
     VariationalFitResult,
     collapsed_bound,
@@ -36,7 +41,10 @@ from .training import (
     fit_collapsed,
     fit_exact,
     fit_variational,
+    identify,
     laplace_structure,
+    load_identification,
+    save_identification,
     variational_elbo_loss,
 )
 
@@ -50,6 +58,7 @@ __all__ = [
     "FactorDissipation",
     "FitResult",
     "HamiltonianSamples",
+    "Identification",
     "InputMatrix",
     "KineticEnergy",
     "KnownNoiseGaussianLikelihood",
@@ -59,11 +68,13 @@ __all__ = [
     "PHSVectorField",
     "RegressionNoise",
     "SkewSymmetricMatrix",
+    "Standardisation",
     "StructurePosterior",
     "TrajectoryBands",
     "VariationalFitResult",
     "VariationalPHSModel",
     "as_dataset",
+    "build_structure",
     "collapsed_bound",
     "estimate_derivatives",
     "estimate_derivatives_windowed",
@@ -71,12 +82,16 @@ __all__ = [
     "fit_collapsed",
     "fit_exact",
     "fit_variational",
+    "identify",
     "laplace_structure",
     "linear_start",
+    "load_identification",
     "measured_derivatives",
     "prepare_data",
     "rollout",
+    "save_identification",
     "sample_hamiltonians",
+    "sample_identified",
     "sample_rollout",
     "select_inducing_points",
     "smoothing_autocorrelation_time",
