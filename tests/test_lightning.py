@@ -286,3 +286,23 @@ def test_test_and_predict_under_inference_mode(tmp_path):
     assert out[0]["dx_mean"].shape == (20, 4) and out[0]["H_var"].shape == (20,)
     assert not out[0]["dx_mean"].is_inference()
     module.predict_hamiltonian(torch.zeros(2, 4, dtype=torch.float64))  # caches stay usable afterwards
+
+
+def test_bands_of_the_one_recipe_draw_jr_and_flag_extrapolation(trained):
+    """The command line's bands of a model of the one recipe draw J/R from their Laplace approximation (as
+    sample_identified does) and warn when their median rises above the training energies."""
+    from phs_torch.cli.integration import integrate, sample_options
+
+    module, _ = trained
+    x0, t = torch.tensor([-3.0, 0.0], dtype=torch.float64), torch.linspace(0, 2, 21, dtype=torch.float64)
+    common = dict(num_samples=8, seed=0, level=0.9, solver={"rtol": 1e-6, "atol": 1e-8}, progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # inside the training energies: no warning
+        auto = integrate(module, x0, t, None, sample_options=sample_options("auto", 256), **common)
+    laplace = integrate(module, x0, t, None, sample_options=sample_options("laplace", 256), **common)
+    point = integrate(module, x0, t, None, sample_options=sample_options("none", 256), **common)
+    assert torch.equal(auto.samples, laplace.samples) and not torch.equal(auto.samples, point.samples)
+    with pytest.warns(UserWarning, match="energies above the training data"):
+        integrate(module, torch.tensor([8.0, 0.0], dtype=torch.float64), t, None,
+                  sample_options=sample_options("auto", 256), **common)
+    assert float(module.model.relative_energy(torch.tensor([8.0, 0.0], dtype=torch.float64))) > 1.5

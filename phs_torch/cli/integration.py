@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..bands import sample_rollout
+from ..bands import band_structure_posterior, sample_rollout, warn_extrapolated_band
 from ..derivatives import SecondOrderUnits
 from ..dynamics import InputSignal, as_input_signal
 from ..errors import ConfigError
@@ -31,6 +31,7 @@ from ..lightning import (
     checkpoint_class,
     read_checkpoint,
 )
+from ..models import ExactPHSModel
 from ..plotting import plot_rollout
 from ..structure import build_structure
 from ..systems import MEASURED, KnownCase, get_case
@@ -115,9 +116,10 @@ def check_posterior(structure_posterior: str, info: CheckpointInfo) -> None:
 
 
 def sample_options(structure_posterior: str, num_features: int | None) -> dict[str, Any]:
-    """The keyword arguments of ``sample_hamiltonians`` from the command's options (``auto``: a checkpoint's
-    samples keep the learned J/R)."""
-    options: dict[str, Any] = {} if structure_posterior in ("none", "auto") else {"structure_posterior": structure_posterior}
+    """The sampling options from the command's: ``structure_posterior`` (``"auto"``: for a model of the one recipe
+    J/R from their Laplace approximation where the structure is constant, as ``sample_identified`` draws them;
+    else the learned J/R) and ``num_features``."""
+    options: dict[str, Any] = {"structure_posterior": None if structure_posterior == "none" else structure_posterior}
     if num_features is not None:
         options["num_features"] = num_features
     return options
@@ -179,8 +181,13 @@ def integrate(
         bar.close()
     if num_samples == 0:
         return Integrated(t, mean, mean, mean, mean, mean.new_zeros(mean.shape[0], 0, *mean.shape[1:]))
+    options = dict(sample_options)
+    choice = options.pop("structure_posterior", None)
+    if choice == "auto" and getattr(module, "recipe", None) != "robust":
+        choice = None  # the paper recipe's bands keep the learned J/R
     try:
-        paths = module.sample_hamiltonians(num_samples, seed=seed, **sample_options)
+        posterior = band_structure_posterior(model, choice)
+        paths = module.sample_hamiltonians(num_samples, seed=seed, structure_posterior=posterior, **options)
     except (TypeError, ValueError) as err:
         raise ConfigError(f"num_samples: sampled rollouts are not available for this model ({err}); use --num_samples 0") from None
     signal = as_input_signal(u, model.structure.m)
@@ -194,6 +201,8 @@ def integrate(
         bar.close()
     lower, upper = bands.band(level)
     samples, sample_mean = bands.trajectories, bands.mean
+    if isinstance(model, ExactPHSModel):  # (the variational model's reference states are its inducing points)
+        warn_extrapolated_band(model, samples, t)
     if x0.dim() == 1:  # one initial state: drop the B axis
         samples, sample_mean, lower, upper = samples[:, :, 0], sample_mean[:, 0], lower[:, 0], upper[:, 0]
     return Integrated(t, mean, sample_mean, lower, upper, samples)

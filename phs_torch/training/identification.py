@@ -32,7 +32,6 @@ class Identification:
     seconds: float = 0.0
     info: dict[str, Any] = field(default_factory=dict)
     _posterior: StructurePosterior | None = field(default=None, init=False, repr=False)
-    _energy_range: tuple[float, float] | None = field(default=None, init=False, repr=False)
 
     def structure_posterior(self) -> StructurePosterior:
         """The Laplace approximation of the learned J/R entries (:func:`~phs_torch.training.laplace_structure`,
@@ -56,19 +55,9 @@ class Identification:
             return self.model.predict_hamiltonian(torch.as_tensor(x, dtype=torch.float64))
 
     def relative_energy(self, x: Tensor) -> Tensor:
-        r"""Posterior-mean H at ``x (..., n)`` on the scale of the training data's energies: ``(...)``, 0 at the
-        lowest and 1 at the highest energy of the smoothed training states,
-        :math:`(\bar H(x) - \min_b \bar H(x_b)) / (\max_b \bar H(x_b) - \min_b \bar H(x_b))`.
-
-        Above 1 the state lies at an energy no training state reached, where H is extrapolated by the GP prior
-        (the generalisation suite's tests outside the training region reach 1.3-3.6 on seven of eight systems,
-        those inside at most 1.01; README)."""
-        if self._energy_range is None:
-            H = self.hamiltonian(self.estimate.x_smooth)
-            self._energy_range = (float(H.min()), float(H.max()))
-        lo, hi = self._energy_range
-        x = torch.as_tensor(x, dtype=torch.float64)
-        return ((self.hamiltonian(x.reshape(-1, x.shape[-1])) - lo) / max(hi - lo, 1e-300)).reshape(x.shape[:-1])
+        """Posterior-mean H at ``x (..., n)`` on the scale of the training states' energies (0 at the lowest, 1 at
+        the highest): :meth:`~phs_torch.models.PHSPredictive.relative_energy` of the model."""
+        return self.model.relative_energy(x)
 
     def entry_standard_errors(self) -> dict[str, tuple[float, float]]:
         """``{entry: (value, standard error)}`` of the learned J/R/G entries in the data's units, from the Laplace
