@@ -307,34 +307,6 @@ class PHSPredictive:
         mean = torch.cat(means)
         return (mean, torch.cat(variances)) if return_var else mean
 
-    @_differentiable_in_x
-    def unexplained_variance(self, x: Any) -> Tensor:
-        r"""The fraction of the prior variance of :math:`\nabla H` that the data leave at ``x (..., n)``:
-
-        .. math::
-            \rho(x) = \frac{\operatorname{tr} \operatorname{Cov}[\nabla \tilde H(\tilde x) \mid \mathcal D]}
-                            {\operatorname{tr} \operatorname{Cov}[\nabla \tilde H(\tilde x)]} \in [0, 1],
-
-        in the model's (standardised) units, ``(...)``. Near the training states the data explain most of it
-        (:math:`\rho \ll 1`); away from them, in any direction (above the training energies, below or beside
-        them), it tends to 1: there H is the prior's extrapolation and bands are not calibrated. Unlike an energy
-        threshold it needs no notion of "higher" or "lower".
-        """
-        self._check_eval()
-        ref = self._reference
-        x = check_finite(as_tensor(x, "x", dtype=ref.dtype, device=ref.device), "x")
-        if x.dim() == 0 or x.shape[-1] != self.n:
-            raise ValueError(f"`x` must have shape (..., {self.n}); got shape {tuple(x.shape)}")
-        batch = x.shape[:-1]
-        z = self._to_model_units(x.reshape(-1, self.n))
-        kernel = self.covar_module
-        out = []
-        for zc in torch.split(z, PREDICTION_CHUNK):
-            prior = kernel.gradient_covariance(zc, zc, diag=True).diagonal(dim1=-2, dim2=-1).sum(-1)  # (M,)
-            explained = self._explained_blocks(self._pseudo_cross(zc, "gradient")).diagonal(dim1=-2, dim2=-1).sum(-1)
-            out.append(((prior - explained) / prior.clamp_min(1e-300)).clamp(0.0, 1.0))
-        return torch.cat(out).reshape(batch)
-
     def relative_energy(self, x: Any) -> Tensor:
         r"""Posterior-mean H at ``x (..., n)`` on the scale of the model's reference states' energies: ``(...)``, 0 at
         the lowest and 1 at the highest energy of the training states (the exact model; the inducing points of the
