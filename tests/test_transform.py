@@ -114,3 +114,38 @@ def test_the_transform_moves_and_round_trips_through_the_payload():
     assert torch.equal(rebuilt.predict_hamiltonian(x[:4]), model.predict_hamiltonian(x[:4]))
     assert torch.equal(rebuilt.predict_derivative(x[:4], torch.ones(4, 1, dtype=D64)),
                        model.predict_derivative(x[:4], torch.ones(4, 1, dtype=D64)))
+
+
+def test_a_variational_model_with_the_transform_is_the_data_unit_one():
+    """The sparse model in standardised units (inducing values of H~ at Z~, whitened q(v)) against the data-unit
+    model with inducing points mu + D Z~ and the mapped hyperparameters: K_uu scales by c^2, so the whitened q(v)
+    is the same and so are the predictions (to the jitter's rounding)."""
+    from phs_torch.models import VariationalPHSModel
+
+    _, _, x, st = _pair()
+    gen = torch.Generator().manual_seed(7)
+    Zs = torch.randn(6, 2, generator=gen, dtype=D64)
+    structure = PHSStructure(2, J=J2, R=DiagonalDissipation(2, [0.0, 0.3], [False, True]), G=[[0.0], [2e-3]])
+    ell, sf2 = torch.tensor([0.9, 1.4], dtype=D64), 1.7
+    sparse = VariationalPHSModel(Zs, StandardisedStructure(structure, st), variational_distribution="cholesky")
+    dense = VariationalPHSModel(st.data_states(Zs), copy.deepcopy(structure), variational_distribution="cholesky")
+    mean = torch.randn(6, generator=gen, dtype=D64)
+    chol = torch.tril(0.3 * torch.randn(6, 6, generator=gen, dtype=D64)) + torch.eye(6, dtype=D64)
+    for model, lengthscale, outputscale in ((sparse, ell, sf2), (dense, st.D * ell, float(st.c) ** 2 * sf2)):
+        model.covar_module.base_kernel.base_kernel.lengthscale = lengthscale
+        model.covar_module.base_kernel.outputscale = outputscale
+        q = model.variational_strategy._variational_distribution
+        with torch.no_grad():
+            q.variational_mean.copy_(mean)
+            q.chol_variational_covar.copy_(chol)
+        model.eval()
+    dense.variational_strategy.jitter_val = sparse.variational_strategy.jitter_val * float(st.c) ** 2  # (K_uu's scale)
+    assert sparse.transform is st and dense.transform is None
+    xt = x[:5]
+    for a, b in zip(sparse.predict_hamiltonian(xt, return_var=True), dense.predict_hamiltonian(xt, return_var=True)):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-8 * float(b.abs().max()))
+    u = torch.ones(5, 1, dtype=D64)
+    for a, b in zip(sparse.predict_derivative(xt, u, return_var=True), dense.predict_derivative(xt, u, return_var=True)):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-8 * float(b.abs().max()))
+    samples = sample_hamiltonians(sparse, 4, seed=0, num_features=64)
+    assert samples.transform is not None and samples(xt).shape == (4, 5)

@@ -81,6 +81,14 @@ def _differentiable_in_x(method: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
+def _mean_and_variance(out: Tensor | tuple[Tensor, Tensor], scale: Callable[[Tensor], Tensor]) -> Tensor | tuple[Tensor, Tensor]:
+    """A prediction in the model's units (a mean, or a mean and its variance) through the linear map ``scale`` to
+    the data's: the variance through it twice."""
+    if isinstance(out, tuple):
+        return scale(out[0]), scale(scale(out[1]))
+    return scale(out)
+
+
 class _MeanDrift(nn.Module):
     """x (..., n) -> posterior mean of (J - R) grad H at x (data units; ``model_units``: the model's)."""
 
@@ -205,10 +213,7 @@ class PHSPredictive:
         tf = self.transform
         if tf is None:
             return self._model_hamiltonian(x, return_var)
-        out = self._model_hamiltonian(tf.states(x), return_var)
-        if not return_var:
-            return tf.data_energy(out)
-        return tf.data_energy(out[0]), tf.data_energy(tf.data_energy(out[1]))
+        return _mean_and_variance(self._model_hamiltonian(tf.states(x), return_var), tf.data_energy)
 
     def _model_hamiltonian(self, x: Tensor, return_var: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         kernel = self.covar_module
@@ -261,10 +266,7 @@ class PHSPredictive:
         tf = self.transform
         if tf is None:
             return self._model_derivative(x, u, return_var)
-        out = self._model_derivative(tf.states(x), u, return_var)
-        if not return_var:
-            return tf.data_derivatives(out)
-        return tf.data_derivatives(out[0]), tf.data_derivatives(tf.data_derivatives(out[1]))
+        return _mean_and_variance(self._model_derivative(tf.states(x), u, return_var), tf.data_derivatives)
 
     def _model_derivative(self, x: Tensor, u: Tensor | None, return_var: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         kernel = self.covar_module
@@ -286,10 +288,7 @@ class PHSPredictive:
         tf = self.transform
         if tf is None:
             return self._model_output(x, return_var)
-        out = self._model_output(tf.states(x), return_var)
-        if not return_var:
-            return tf.data_outputs(out)
-        return tf.data_outputs(out[0]), tf.data_outputs(tf.data_outputs(out[1]))
+        return _mean_and_variance(self._model_output(tf.states(x), return_var), tf.data_outputs)
 
     def _model_output(self, x: Tensor, return_var: bool = False) -> Tensor | tuple[Tensor, Tensor]:
         G = self.structure.input_matrix(x)  # (M, n, m)
