@@ -401,6 +401,11 @@ def evaluate(case: Case, fitted: Fitted, samples: int, seed: int, cache: dict) -
                     if "identification" in fitted.info:  # sample_identified's warning (the other recipes have none)
                         flagged = any("energies above the training data" in str(w.message) for w in caught)
                         out.setdefault(f"energy_warnings_{where}", []).append(flagged)
+                        median = paths.nanmedian(1).values  # (T, n): what the library's flags look at
+                        if bool(torch.isfinite(median).all()):
+                            model = fitted.info["identification"].model
+                            out.setdefault(f"flag_energy_{where}", []).append(float(model.relative_energy(median).max()))
+                            out.setdefault(f"flag_distance_{where}", []).append(float(model.training_distance(median).max()))
                     lo, hi = quantile_bands(paths)
                     inside = (truth >= lo) & (truth <= hi)  # (L, T, n)
                     for i, lv in enumerate(LEVELS):

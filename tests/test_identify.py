@@ -240,7 +240,7 @@ def test_bands_above_the_training_energies_are_flagged(identified):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         sample_identified(ident, torch.tensor([1.0, 0.0], dtype=D64), tt, num_samples=8, seed=0)
-        sample_identified(ident, x[0], tt, num_samples=8, seed=0, warn_energy=None)
+        sample_identified(ident, x[0], tt, num_samples=8, seed=0, warn_energy=None, warn_distance=None)
 
 
 def test_identification_computes_its_laplace_approximation_once(identified, monkeypatch):

@@ -294,7 +294,8 @@ def test_bands_of_the_one_recipe_draw_jr_and_flag_extrapolation(trained):
     from phs_torch.cli.integration import integrate, sample_options
 
     module, _ = trained
-    x0, t = torch.tensor([-3.0, 0.0], dtype=torch.float64), torch.linspace(0, 2, 21, dtype=torch.float64)
+    x0 = module.model.transform.data_states(module.model.train_x[20])  # a (smoothed) training state
+    t = torch.linspace(0, 2, 21, dtype=torch.float64)
     common = dict(num_samples=8, seed=0, level=0.9, solver={"rtol": 1e-6, "atol": 1e-8}, progress=False)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # inside the training energies: no warning

@@ -24,10 +24,14 @@ from ..sampling import sample_hamiltonians
 from ..training import Identification, StructurePosterior, laplace_structure
 from .rollout import sample_rollout
 
-__all__ = ["DEFAULT_WARN_ENERGY", "band_structure_posterior", "sample_identified", "warn_extrapolated_band"]
+__all__ = ["DEFAULT_WARN_DISTANCE", "DEFAULT_WARN_ENERGY", "band_structure_posterior", "sample_identified",
+           "warn_extrapolated_band"]
 
 #: the relative energy (1 = the highest training state's) above which a band is flagged as extrapolated
 DEFAULT_WARN_ENERGY = 1.1
+#: the distance to the nearest training state (in the training states' stds) beyond which a band is flagged as
+#: extrapolated (chosen on the generalisation suite, ``experiments/generalisation.py``; docs/extrapolation.md)
+DEFAULT_WARN_DISTANCE = 0.5
 
 
 def band_structure_posterior(model: Any, choice: str | None = "auto",
@@ -54,7 +58,8 @@ def band_structure_posterior(model: Any, choice: str | None = "auto",
 def sample_identified(ident: Identification, x0: Any, t: Any, u: InputSignal = None, *, num_samples: int = 64,
                       seed: int | None = 0, num_features: int = 2048, structure_posterior: str | None = "auto",
                       method: str = "dopri5", rtol: float = 1e-5, atol: float = 1e-7,
-                      warn_energy: float | None = DEFAULT_WARN_ENERGY) -> Tensor:
+                      warn_energy: float | None = DEFAULT_WARN_ENERGY,
+                      warn_distance: float | None = DEFAULT_WARN_DISTANCE) -> Tensor:
     """``num_samples`` posterior trajectories ``(T, S, [B,] n)`` from ``x0 ((B,) n)`` at times ``t (T,)`` under
     ``u`` (a signal of the data's time), in the data's units.
 
@@ -62,8 +67,9 @@ def sample_identified(ident: Identification, x0: Any, t: Any, u: InputSignal = N
     structure is constant (falling back to the point estimate where its Hessian is not positive
     definite), None always uses the point estimate, ``"laplace"`` insists (:func:`band_structure_posterior`).
 
-    ``warn_energy``: warn when the per-time median of the samples reaches a relative energy above this
-    (1 = the highest energy of the training states; None: never; :func:`warn_extrapolated_band`)."""
+    ``warn_energy``, ``warn_distance``: warn when the per-time median of the samples reaches a relative energy above
+    ``warn_energy`` (1 = the highest energy of the training states) or a distance to the nearest training state above
+    ``warn_distance`` training-state stds (None: not that check; :func:`warn_extrapolated_band`)."""
     model = ident.model
     # (the Identification's cached approximation: one Hessian per fit)
     posterior = band_structure_posterior(model, structure_posterior, ident.structure_posterior)
@@ -72,27 +78,36 @@ def sample_identified(ident: Identification, x0: Any, t: Any, u: InputSignal = N
     x0, t = torch.as_tensor(x0, dtype=torch.float64), torch.as_tensor(t, dtype=torch.float64)
     bands = sample_rollout(paths, x0, t, u, energy=None, method=method, rtol=rtol, atol=atol)  # (the model's units transform)
     samples = bands.trajectories[:, :, 0] if x0.dim() == 1 else bands.trajectories  # (T, S, [B,] n)
-    if warn_energy is not None:
-        warn_extrapolated_band(model, samples, t, float(warn_energy), stacklevel=3)
+    warn_extrapolated_band(model, samples, t, warn_energy, warn_distance, stacklevel=3)
     return samples
 
 
-def warn_extrapolated_band(model: Any, samples: Tensor, t: Tensor, level: float = DEFAULT_WARN_ENERGY, *,
-                           stacklevel: int = 2) -> float | None:
-    """Warn when the per-time median of ``samples (T, S, [B,] n)`` reaches a relative energy
-    (:meth:`~phs_torch.models.PHSPredictive.relative_energy`) above ``level``; returns the peak relative energy
-    (None for diverging samples, which have no median to place). On the generalisation suite
-    (``experiments/generalisation.py``) the tests inside the training region stay at or below the default level
-    and most of those outside it, whose bands are not calibrated, rise above it."""
+def warn_extrapolated_band(model: Any, samples: Tensor, t: Tensor, energy: float | None = DEFAULT_WARN_ENERGY,
+                           distance: float | None = DEFAULT_WARN_DISTANCE, *, stacklevel: int = 2) -> dict[str, float]:
+    """Warn when the per-time median of ``samples (T, S, [B,] n)`` leaves the region of the training data: it reaches
+    a relative energy (:meth:`~phs_torch.models.PHSPredictive.relative_energy`) above ``energy``, or a distance to the
+    nearest training state (:meth:`~phs_torch.models.PHSPredictive.training_distance`) above ``distance`` (in the
+    training states' stds: below or beside the training states as well as above them); None skips a check.
+    Returns the peaks ``{"energy": .., "distance": ..}`` of the checks made (empty for diverging samples, which
+    have no median to place). The defaults were chosen on the generalisation suite (``experiments/generalisation.py``):
+    bands inside the training region stay within them, and bands outside it, whose coverage is not calibrated,
+    leave them."""
     median = samples.nanmedian(1).values  # (T, [B,] n)
     if not bool(torch.isfinite(median).all()):
-        return None
-    energy = model.relative_energy(median)  # (T, [B])
-    peak = float(energy.max())
-    if peak > level:
-        first = int(torch.nonzero((energy > level).reshape(len(t), -1).any(-1))[0])
-        warnings.warn(f"the sampled trajectories reach energies above the training data's (relative energy {peak:.2f}, "
-                      f"1 = the highest training state; first above {level:g} at t = {float(t[first]):.4g}): there H is "
-                      "extrapolated by the GP prior and the band's coverage is not calibrated", UserWarning,
-                      stacklevel=stacklevel + 1)
-    return peak
+        return {}
+    peaks: dict[str, float] = {}
+    checks = (("energy", energy, model.relative_energy, "energies above the training data's (relative energy {:.2f}, "
+               "1 = the highest training state"),
+              ("distance", distance, model.training_distance, "states away from every training state (distance {:.2f} "
+               "training-state stds from the nearest"))
+    for name, level, measure, text in checks:
+        if level is None:
+            continue
+        values = measure(median).reshape(len(t), -1)  # (T, B)
+        peaks[name] = float(values.max())
+        if peaks[name] > level:
+            first = int(torch.nonzero((values > level).any(-1))[0])
+            warnings.warn(f"the sampled trajectories reach {text.format(peaks[name])}; first above {level:g} at "
+                          f"t = {float(t[first]):.4g}): there H is extrapolated by the GP prior and the band's coverage "
+                          "is not calibrated", UserWarning, stacklevel=stacklevel + 1)
+    return peaks

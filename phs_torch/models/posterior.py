@@ -325,6 +325,25 @@ class PHSPredictive:
             H = self._model_hamiltonian(self._to_model_units(x.reshape(-1, self.n)))
         return ((H - lo) / max(hi - lo, 1e-300)).reshape(x.shape[:-1])
 
+    def training_distance(self, x: Any) -> Tensor:
+        r"""The distance of ``x (..., n)`` to the nearest of the model's reference states (the exact model's
+        training states; the variational one's inducing points), in standard deviations of those states per
+        component: :math:`\min_b \| S^{-1} (x - x_b) \|_2` with S the diagonal of their stds: ``(...)``.
+
+        It catches a state that leaves the region the data cover in any direction (above, below or beside the
+        training energies), which :meth:`relative_energy` alone does not."""
+        self._check_eval()
+        ref = self._reference.detach()
+        x = check_finite(as_tensor(x, "x", dtype=ref.dtype, device=ref.device), "x")
+        if x.dim() == 0 or x.shape[-1] != self.n:
+            raise ValueError(f"`x` must have shape (..., {self.n}); got shape {tuple(x.shape)}")
+        scale = ref.std(0) if ref.shape[0] > 1 else torch.ones_like(ref[0])
+        scale = torch.where(scale > 0, scale, torch.ones_like(scale))
+        z, zr = self._to_model_units(x.reshape(-1, self.n)) / scale, ref / scale
+        rows = max(1, PREDICTION_CHUNK * PREDICTION_CHUNK // max(1, zr.shape[0]))
+        out = torch.cat([torch.cdist(zc, zr).amin(-1) for zc in torch.split(z, rows)])
+        return out.reshape(x.shape[:-1])
+
     def _to_model_units(self, x: Tensor) -> Tensor:
         return x if self.transform is None else self.transform.states(x)
 
