@@ -17,10 +17,10 @@ D64 = torch.float64
 
 @pytest.fixture(scope="module")
 def oscillator():
-    """A lightly damped oscillator (H = |x|^2 / 2, r = 0.05) from (2, 0) over 10 s: its states fill the ring of
-    radii 1.56..2, so (0.4, 0) lies below every training energy, inside the ring's hole."""
+    """A lightly damped oscillator (H = |x|^2 / 2, r = 0.02) from (2, 0) over 10 s: its states fill the ring of
+    radii 1.81..2, so (0.2, 0) lies below every training energy, in the ring's hole (1.2 training stds away)."""
     def field(t, x):
-        return torch.stack([x[..., 1], -x[..., 0] - 0.05 * x[..., 1]], -1)
+        return torch.stack([x[..., 1], -x[..., 0] - 0.02 * x[..., 1]], -1)
 
     t = torch.linspace(0, 10, 101, dtype=D64)
     x = odeint(field, torch.tensor([2.0, 0.0], dtype=D64), t, rtol=1e-10, atol=1e-12)
@@ -43,7 +43,7 @@ def _bands(ident, x0, flags=True):
 
 def test_a_band_below_and_beside_the_training_states_is_flagged(oscillator):
     ident, _ = oscillator
-    samples, t, messages = _bands(ident, [0.4, 0.0])
+    samples, t, messages = _bands(ident, [0.2, 0.0])
     median = samples.nanmedian(1).values
     assert float(ident.model.relative_energy(median).max()) < 0  # below every training energy: no energy warning
     assert float(ident.model.training_distance(median).max()) > DEFAULT_WARN_DISTANCE
@@ -58,7 +58,7 @@ def test_a_band_inside_the_training_states_is_not_flagged(oscillator):
 
 def test_a_band_above_the_training_energies_is_flagged_by_both(oscillator):
     ident, _ = oscillator
-    _, _, messages = _bands(ident, [3.0, 0.0])
+    _, _, messages = _bands(ident, [4.0, 0.0])
     assert any("energies above the training data" in m for m in messages)
     assert any("away from every training state" in m for m in messages)
 
@@ -68,11 +68,11 @@ def test_the_distance_is_in_training_stds_and_the_checks_can_be_switched_off(osc
     model = ident.model
     X = ident.estimate.x_smooth
     # independent: the nearest smoothed training state, in the smoothed states' stds
-    probe = torch.tensor([[0.4, 0.0], [5.0, 5.0]], dtype=D64)
+    probe = torch.tensor([[0.2, 0.0], [5.0, 5.0]], dtype=D64)
     expected = (((probe[:, None] - X[None]) / X.std(0)).pow(2).sum(-1).sqrt()).amin(-1)
     torch.testing.assert_close(model.training_distance(probe), expected, rtol=1e-10, atol=1e-12)
     assert model.training_distance(probe.reshape(1, 2, 2)).shape == (1, 2)
-    samples, t, messages = _bands(ident, [0.4, 0.0], flags=False)
+    samples, t, messages = _bands(ident, [0.2, 0.0], flags=False)
     assert messages == []
     peaks = warn_extrapolated_band(model, samples, t, energy=None, distance=1e9)
     assert set(peaks) == {"distance"} and peaks["distance"] > DEFAULT_WARN_DISTANCE

@@ -31,7 +31,7 @@ __all__ = ["DEFAULT_WARN_DISTANCE", "DEFAULT_WARN_ENERGY", "band_structure_poste
 DEFAULT_WARN_ENERGY = 1.1
 #: the distance to the nearest training state (in the training states' stds) beyond which a band is flagged as
 #: extrapolated (chosen on the generalisation suite, ``experiments/generalisation.py``; docs/extrapolation.md)
-DEFAULT_WARN_DISTANCE = 0.5
+DEFAULT_WARN_DISTANCE = 1.0
 
 
 def band_structure_posterior(model: Any, choice: str | None = "auto",
