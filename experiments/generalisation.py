@@ -47,7 +47,8 @@ rises above the training data's energies, and apply the coverage criterion to th
     python experiments/generalisation.py --systems pendulum rlc --seeds 0 --samples 32
     python experiments/generalisation.py --heldout --recipes identify previous-prefit --plain --json h.json
     python experiments/generalisation.py --merge a.json b.json      # tables from saved runs
-    python experiments/generalisation.py --merge a.json b.json --markdown --recipes identify   # the README's
+    python experiments/generalisation.py --merge a.json b.json --markdown --recipes identify   # docs/generalisation.md
+    python experiments/generalisation.py --merge a.json b.json --flags          # docs/extrapolation.md
 """
 
 from __future__ import annotations
@@ -628,6 +629,35 @@ def _line(name: str, seed: int, rec: str, out: dict, total: float) -> str:
             f" total {total:.1f}s{warn}")
 
 
+def flag_table(results: dict, recipe: str = "identify") -> None:
+    """Per system: the peaks of the band medians' relative energy and training distance (the library's two
+    extrapolation checks, :func:`phs_torch.bands.warn_extrapolated_band`), and how many inside / outside tests the
+    library's defaults flag (over all seeds)."""
+    from phs_torch.bands import DEFAULT_WARN_DISTANCE, DEFAULT_WARN_ENERGY
+
+    print(f"\n=== extrapolation flags of {recipe} (defaults: relative energy > {DEFAULT_WARN_ENERGY:g} or distance > "
+          f"{DEFAULT_WARN_DISTANCE:g} training stds)")
+    print("| system | inside: max distance, max energy | flagged inside | outside: min distance, min energy "
+          "| outside flagged by energy / by distance / by either |")
+    print("|---|---|---|---|---|")
+    for name, recs in results.items():
+        runs = [r for r in recs.get(recipe, []) if "flag_distance_inside" in r]
+        if not runs:
+            continue
+        row = {}
+        for where in ("inside", "outside"):
+            d = [v for r in runs for v in r[f"flag_distance_{where}"]]
+            e = [v for r in runs for v in r[f"flag_energy_{where}"]]
+            by_e = sum(v > DEFAULT_WARN_ENERGY for v in e)
+            by_d = sum(v > DEFAULT_WARN_DISTANCE for v in d)
+            either = sum(a > DEFAULT_WARN_ENERGY or b > DEFAULT_WARN_DISTANCE for a, b in zip(e, d))
+            row[where] = (d, e, by_e, by_d, either, len(d))
+        d, e, _, _, either, k = row["inside"]
+        do, eo, by_e, by_d, either_o, ko = row["outside"]
+        print(f"| {name} | {max(d):.2f}, {max(e):.2f} | {either}/{k} | {min(do):.2f}, {min(eo):.2f} "
+              f"| {by_e}/{ko} / {by_d}/{ko} / {either_o}/{ko} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--systems", nargs="+", default=list(SUITE_CASES), choices=list(SUITE_CASES) + list(HELDOUT_CASES),
@@ -645,6 +675,7 @@ def main() -> None:
     parser.add_argument("--merge", type=Path, nargs="+", default=None, help="print the tables of saved runs")
     parser.add_argument("--markdown", action="store_true", help="with --merge: the README's tables (the first recipe "
                         "of --recipes, or of the files, is the main one)")
+    parser.add_argument("--flags", action="store_true", help="with --merge: the extrapolation flags' table")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     global QUANTILE_METHOD
@@ -653,6 +684,9 @@ def main() -> None:
     if args.merge:
         results = _merge(args.merge)
         recipes = sorted({r for recs in results.values() for r in recs if r != "plain"}, key=lambda r: (r != "previous", r))
+        if args.flags:
+            flag_table(results)
+            return
         if args.markdown:
             order = [r for r in args.recipes if r in recipes] if args.recipes != ["previous"] else []
             markdown(results, order + [r for r in recipes if r not in order])
