@@ -3,7 +3,7 @@ with the GP alone against the GP plus polynomial basis functions of degree 2 and
 per degree), per system of the generalisation suite.
 
 The quartic basis is what lets duffing's and the loudspeaker's bands cover the states outside the training
-region (README, "Outside the training region"), and what makes the pendulum's diverge; if the evidence
+region (docs/generalisation.md, "Outside the training region"), and what makes the pendulum's diverge; if the evidence
 preferred it exactly where it helps, `identify` could choose it. Prints the final loss (negative log marginal
 likelihood per row, lower is better) of each prior and the one the evidence picks.
 

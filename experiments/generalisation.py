@@ -233,7 +233,7 @@ RECIPES: dict[str, Callable[[Case, list, int], Fitted]] = {
     "plain": recipe_plain,
     "previous-prefit": lambda c, tr, s: recipe_previous(c, tr, s, start="prefit"),
     "identify": recipe_identify,
-    # the levers of identify, one switched off at a time (the lever study of the README)
+    # the levers of identify, one switched off at a time (the lever study of docs/generalisation.md)
     "identify-se": lambda c, tr, s: recipe_identify(c, tr, s, {"time_kernel": "se"}),
     "identify-cdd": lambda c, tr, s: recipe_identify(c, tr, s, {"noise": "derivatives"}),
     "identify-diag": lambda c, tr, s: recipe_identify(c, tr, s, {"noise": "diagonal"}),
@@ -554,7 +554,7 @@ def summarise_unflagged(results: dict, recipes: list[str]) -> None:
 
 
 def markdown(results: dict, recipes: list[str]) -> None:
-    """The README's tables: per system the main recipe against ``previous`` and ``plain``; per recipe the
+    """The tables of docs/generalisation.md: per system the main recipe against ``previous`` and ``plain``; per recipe the
     means over the systems (coverage, errors relative to plain, the worst identification error)."""
     main_recipe = recipes[0]
     print("| system | n, m | recipe | worst entry error | H rel RMSE in / out | traj nRMSE in / out | "
@@ -673,7 +673,7 @@ def main() -> None:
                              "default) or torch.quantile's (type 7, the runs before the library used type 6)")
     parser.add_argument("--json", type=Path, default=None, help="write the results (after every system)")
     parser.add_argument("--merge", type=Path, nargs="+", default=None, help="print the tables of saved runs")
-    parser.add_argument("--markdown", action="store_true", help="with --merge: the README's tables (the first recipe "
+    parser.add_argument("--markdown", action="store_true", help="with --merge: the tables of docs/generalisation.md (the first recipe "
                         "of --recipes, or of the files, is the main one)")
     parser.add_argument("--flags", action="store_true", help="with --merge: the extrapolation flags' table")
     args = parser.parse_args()

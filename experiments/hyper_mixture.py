@@ -6,7 +6,7 @@ negative log marginal likelihood in all raw (unconstrained) parameters
 (:func:`phs_torch.training.laplace.marginal_hessian`), is drawn G times; each draw conditions S / G pathwise samples of H, and
 the bands are the quantiles of the mixture. Directions whose curvature is not positive (a noise at its
 floor, an entry at its bound) get no spread. Used by ``generalisation.py --recipes identify-hypermix``;
-measured there (README, "Generalisation"), it is not part of the library.
+measured there (docs/generalisation.md), it is not part of the library.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ N = 501 training set (x0 = [5, 0], u = 0.1 sin t, noise 0.15), seeds 0..4; learn
 centred H RMSE on the grid [-4, 4]^2 (step 0.1); the trajectory MSE from x0 = [-3, 0], u = 0, over
 0..100 s every 0.01 s; the coverage of the true trajectory by the central bands of S sampled
 Hamiltonians at 50/80/90/95 % over 0..20 s and 0..100 s. "paper path" is ``prepare_data`` +
-``ExactPHSModel.from_data`` + ``fit_exact`` + ``sample_hamiltonians`` (the README's magnet figures);
+``ExactPHSModel.from_data`` + ``fit_exact`` + ``sample_hamiltonians`` (docs/magnet_oscillator.md's figures);
 "identify" is :func:`phs_torch.training.identify` + :func:`phs_torch.bands.sample_identified`.
 
     python experiments/magnet_identify.py               # 5 seeds, S = 128 (~4 min on 2 cores)

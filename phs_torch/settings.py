@@ -10,7 +10,7 @@ CPU threads is, in this order,
    torch's own default (the number of physical cores) on larger ones.
 
 On a small shared machine torch's default of one thread per core makes every Cholesky factorisation
-wait for the busiest core; one thread is then the faster choice (the measurement is in the README).
+wait for the busiest core; one thread is then the faster choice (the measurement is in docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ squared derivative error over the posterior variance has medians 0.46-0.53 (Mate
 (Matern-7/2) on the eight systems of :mod:`phs_torch.systems.suite` (``experiments/time_gp_errors.py``);
 :func:`~phs_torch.training.identify` uses the Matern-5/2 kernel by default (``time_kernel="matern72"`` for the other).
 
-Recipe (measured on the generalisation suite, README): fit an SE time-GP on at most 150 points per
+Recipe (measured on the generalisation suite, ``experiments/generalisation.py``, docs/generalisation.md): fit an SE time-GP on at most 150 points per
 trajectory from three lengthscale starts (3, 10, 30 sample steps; the best per component), then the
 Matern-5/2 lengthscale, signal variance and mean from the SE values with the SE noise variance held
 (the Matern's own noise estimate absorbs the harmonics as noise). The posterior is exact on all

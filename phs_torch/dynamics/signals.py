@@ -31,7 +31,7 @@ class RecordedInput(nn.Module):
             ``"zoh"`` (zero-order hold: u(t) = u(t_k) on [t_k, t_{k+1}), as a digital-to-analogue
             converter holds it). The default is measured: on the Silverbox benchmark (a multisine up to
             a third of the Nyquist frequency) a simulated cubic model was far more accurate with the
-            spline than with linear interpolation or zero-order hold (README, "Silverbox").
+            spline than with linear interpolation or zero-order hold (``experiments/silverbox_interpolation.py``, docs/silverbox.md).
         boundary: the spline's end conditions, ``"not-a-knot"`` (default; reproduces cubics) or
             ``"natural"`` (zero second derivative at both ends).
 

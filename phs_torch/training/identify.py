@@ -62,7 +62,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             The states then enter as measured, and the noise is the variances (diagonal) plus the learned i.i.d.
             part: ``time_kernel``, ``noise`` and ``iterate`` do not apply.
 
-    The levers of the recipe (each measured on the generalisation suite, which chose the defaults; README):
+    The levers of the recipe (each measured on the generalisation suite, which chose the defaults; docs/generalisation.md):
         time_kernel: ``"matern52"`` (default), ``"matern72"`` (smoother: derivative variances less
             conservative, bands narrower) or ``"se"`` (the SE time-GP of
             :func:`~phs_torch.derivatives.estimate_derivatives`).
@@ -78,14 +78,14 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         iterate: take the noise's Jacobian from the first GP fit (True) or from the pre-fit (False).
         hamiltonian_kernel: the GP prior's kernel of H: ``"se"`` (default) or ``"matern52"`` (a rougher prior,
             closed form, :mod:`~phs_torch.kernels.closed_form`: entries, H and rollouts; no sample paths, and on the
-            generalisation suite its posterior mean extrapolates worse, README).
+            generalisation suite its posterior mean extrapolates worse, docs/generalisation.md).
         basis_degree: None (default): H is the GP alone. An integer d: H is a polynomial of degree d with
             Gaussian weights plus the GP (:mod:`~phs_torch.training.basis`, Rasmussen & Williams 2006,
             Sec. 2.7); both fits maximise its marginal likelihood and the samples draw the weights from
             their posterior, so the bands widen like the polynomial outside the training states. For
             polynomial energies (springs, Duffing-type stiffness); on bounded or periodic potentials
             (a pendulum) the extrapolated polynomial can be unbounded below and trajectories diverge
-            (measured on the generalisation suite, README).
+            (measured on the generalisation suite, docs/generalisation.md).
         basis_variance: the prior variance of the basis weights (standardised units; default 1e4, the
             vague limit): their value, or the start of the learned ones with ``learn_basis_variance``
             (one per degree, by the marginal likelihood).
