@@ -1,6 +1,7 @@
 """Trajectory files (``.npz``, ``.csv``): reading and validation.
 
-**npz** keys (other keys, e.g. ``x_true``, are ignored):
+**npz** keys (another key, e.g. ``x_true``, is ignored with a warning that names it; one that looks like a
+misspelt known key, e.g. ``X`` or ``trajectroy``, is refused):
 
 ============== =========== ==========================================================
 key            shape       meaning
@@ -15,7 +16,9 @@ key            shape       meaning
 
 **csv**: a header row, then one row per sample. Columns ``t``, ``x0 .. x{n-1}``, optionally
 ``u0 .. u{m-1}``, ``dx0 .. dx{n-1}``, ``dx_var0 .. dx_var{n-1}``, ``trajectory``; indices start
-at 0 and have no gaps; other columns are ignored. Example::
+at 0 (or 1) and have no gaps. A column of another name is ignored with a warning that names it; one that looks
+like a misspelt known column (``trajectroy``, ``u_0``, ``X1``) is refused, since reading on without it would
+merge trajectories or drop inputs. Example::
 
     trajectory,t,x0,x1,u0
     0,0.0,5.01,-0.02,0.0
@@ -96,6 +99,31 @@ def _error(source: str, key: str, message: str) -> DataFileError:
     return DataFileError(f"{source}: `{key}` {message}")
 
 
+_KNOWN_NAMES = ("t", "trajectory", "x", "u", "dx", "dx_var")
+
+
+def _check_unknown_columns(path: Path, unknown: list[str]) -> None:
+    """Refuse columns that look like a misspelt known one (a case or separator slip, an edit or two away); warn
+    about (and ignore) the others."""
+    import difflib
+    import warnings
+
+    suspicious = []
+    for name in unknown:
+        key = re.sub(r"[\s_\-.]+(?=\d+$)", "", name.strip()).lower()  # u_0 -> u0, X 1 -> x1
+        stem = re.sub(r"\d+$", "", key)
+        if key in _KNOWN_NAMES or _CSV_COLUMN.match(key) or stem in ("x", "u", "dx", "dx_var") or \
+                difflib.get_close_matches(key, ["t", "trajectory"], n=1, cutoff=0.55):
+            suspicious.append(name)
+    if suspicious:
+        raise DataFileError(f"{path}: column(s) {suspicious} look like misspelt known columns (t, x0.., u0.., dx0.., "
+                            "dx_var0.., trajectory; numbered without separators, lower case); rename them, or give "
+                            "other columns names unlike these")
+    if unknown:
+        warnings.warn(f"{path}: column(s) {unknown} are not trajectory data (t, x0.., u0.., dx0.., dx_var0.., "
+                      "trajectory) and are ignored", UserWarning, stacklevel=4)
+
+
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as f:
@@ -150,6 +178,7 @@ def _read_csv(path: Path) -> dict[str, np.ndarray]:
         match = _CSV_COLUMN.match(h)
         if match:
             groups.setdefault(match.group(1), {})[int(match.group(2))] = h
+    _check_unknown_columns(path, [h for h in header if h not in ("t", "trajectory") and not _CSV_COLUMN.match(h)])
     if "x" not in groups:
         raise DataFileError(f"{path}: missing state columns `x0`, `x1`, ... (header: {header})")
     for prefix, cols in groups.items():
@@ -173,7 +202,9 @@ def read_trajectory_file(path: str | Path) -> dict[str, np.ndarray]:
         raise DataFileError(f"data.path: not a file: {path}")
     suffix = path.suffix.lower()
     if suffix == ".npz":
-        return _read_npz(path)
+        arrays = _read_npz(path)
+        _check_unknown_columns(path, [k for k in arrays if k not in _KNOWN_NAMES])
+        return arrays
     if suffix == ".csv":
         return _read_csv(path)
     raise DataFileError(f"data.path: {path}: unsupported file type {suffix!r}; use .npz or .csv")

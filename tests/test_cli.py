@@ -46,6 +46,7 @@ def test_fit_writes_one_run_folder_with_summary_and_checkpoint(fitted_run, magne
     assert summary["data"] == str(magnet_file) and summary["points"] == 101
     text = (folder / "summary.txt").read_text()
     assert f"{entry['value']:.6g}" in text and "R[2,2]" in text and "Std err: Laplace approximation" in text
+    assert summary["fit"]["recipe"] == "robust" and "Recipe: the one recipe (as identify)" in text
 
 
 def test_resume_continues_the_same_run_and_rollout(fitted_run, magnet_file, monkeypatch, capsys):

@@ -121,8 +121,13 @@ def test_bad_csv_files_name_the_column(tmp_path):
     _fails("line 3 has 2 fields", path=csv("f.csv", "t,x0,x1\n0,1,2\n0.1,1\n"))
     _fails("the first row must be a header", path=csv("g.csv", rows))
     _fails("duplicate column", path=csv("h.csv", "t,x0,x0\n" + rows))
-    dm = PHSDataModule(path=csv("ok.csv", "t,x0,x1,note\n" + "\n".join(f"{0.1 * i},{i},{-i},hello" for i in range(5))))
-    assert dm.n == 2 and dm.m == 0  # an unknown column is ignored
+    with pytest.warns(UserWarning, match=r"\['note'\] are not trajectory data .* and are ignored"):
+        dm = PHSDataModule(path=csv("ok.csv", "t,x0,x1,note\n" + "\n".join(f"{0.1 * i},{i},{-i},hello" for i in range(5))))
+    assert dm.n == 2 and dm.m == 0  # an unknown column is ignored, and named
+    four = "\n".join(f"{i % 2},{0.1 * i},{i},{-i}" for i in range(6))
+    for bad in ("trajectroy", "Trajectory", "traj"):  # read on, it would merge the trajectories: refused
+        _fails(f"['{bad}'] look like misspelt known columns", path=csv(f"{bad}.csv", f"{bad},t,x0,x1\n" + four))
+    _fails("['u_0'] look like misspelt", path=csv("u_0.csv", "t,x0,x1,u_0\n" + rows.replace("\n", ",1\n") + ",1"))
     one_based = PHSDataModule(path=csv("one.csv", "t,x1,x2,u1\n" + "\n".join(f"{0.1 * i},{i},{-i},{i * i}" for i in range(5))))
     zero_based = PHSDataModule(path=csv("zero.csv", "t,x0,x1,u0\n" + "\n".join(f"{0.1 * i},{i},{-i},{i * i}" for i in range(5))))
     assert one_based.n == 2 and one_based.m == 1  # numbered from 1, as the plots and summaries name the states

@@ -8,7 +8,7 @@ import lightning.pytorch as pl
 import pytest
 import torch
 
-from phs_torch import ExactPHSModel, fit_exact
+from phs_torch import ExactPHSModel, fit_exact, prepare_data
 from phs_torch.training import identify
 from phs_torch.errors import ConfigError
 from phs_torch.structure import build_structure
@@ -155,6 +155,11 @@ def test_attach_without_a_trainer_and_errors(datamodule):
         module.predict_hamiltonian(torch.zeros(1, 2))
     with pytest.raises(ConfigError, match="joint error model"):  # the one recipe needs the error model's data
         ExactPHSLightningModule(MAGNET).attach(datamodule.training_data())
+    tr = datamodule.trajectories
+    observed = prepare_data(torch.as_tensor(tr.t[0]), torch.as_tensor(tr.x[0]), u=torch.as_tensor(tr.u[0]),
+                            states="observed", error_model="matern52")
+    with pytest.raises(ConfigError, match="data.states: the one recipe"):  # its noise is for the smoothed states
+        ExactPHSLightningModule(MAGNET).attach(observed)
     module.attach(datamodule.training_data(error_model=True))
     assert module.predict_hamiltonian(torch.zeros(3, 2, dtype=torch.float64)).shape == (3,)
     with pytest.raises(ConfigError, match="structure.n: is 3"):

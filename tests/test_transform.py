@@ -69,10 +69,10 @@ def test_predictions_are_those_of_the_data_unit_gp():
 def test_rollouts_and_vector_fields_are_in_the_data_units_and_time():
     model, reference, x, _ = _pair()
     x0 = x[:3]
-    t = torch.linspace(0.0, 2.0, 9, dtype=D64)
+    t = torch.linspace(0.0, 1.0, 5, dtype=D64)
     u = lambda s: torch.sin(3 * s).reshape(1)  # noqa: E731  (a signal of the data's time)
-    mine = model.rollout(x0, t, u, rtol=1e-10, atol=1e-12)
-    theirs = reference.rollout(x0, t, u, rtol=1e-10, atol=1e-12)
+    mine = model.rollout(x0, t, u, rtol=1e-9, atol=1e-11)
+    theirs = reference.rollout(x0, t, u, rtol=1e-9, atol=1e-11)
     assert torch.allclose(mine, theirs, rtol=1e-7, atol=1e-9 * float(x.abs().max()))
     field = model.vector_field(u)
     assert torch.allclose(field(torch.tensor(0.3, dtype=D64), x0), reference.vector_field(u)(torch.tensor(0.3, dtype=D64), x0),

@@ -138,6 +138,10 @@ class ExactPHSLightningModule(PHSLightningModule):
             return model
         if data.units is not None:
             raise ConfigError("data.standardize: the one recipe standardises its problem itself; set it to false")
+        if not torch.equal(data.x, data.estimate.x_smooth):
+            raise ConfigError("data.states: the one recipe (model.recipe: robust) regresses on the time-GP's smoothed "
+                              "states (its errors-in-variables noise accounts for their errors); set data.states: "
+                              "smoothed, or model.recipe: paper")
         if data.joint is None and any(data.estimate.hyperparameters):  # estimated derivatives without their error model
             raise ConfigError("data: the one recipe (model.recipe: robust) needs the derivatives' joint error model: "
                               "PHSDataModule.training_data(error_model=True), or prepare_data(..., "

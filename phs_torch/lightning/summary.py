@@ -63,8 +63,10 @@ class FitSummary:
         counts = [f"{fit[k]} {k}" for k in ("evaluations", "iterations", "epochs") if fit.get(k) is not None]
         converged = {True: "yes", False: "no", None: "n/a"}[fit.get("converged")]
         lines.append(_pair("Optimizer:", f"{fit.get('optimizer', '?')}, " + ", ".join(counts), "Converged:", converged))
-        if self.seconds is not None:
-            lines.append(_pair("Training time:", f"{self.seconds:.1f} s", "", ""))
+        recipe = {"robust": "the one recipe (as identify)", "paper": "the GP-PHS paper's"}.get(fit.get("recipe"))
+        if self.seconds is not None or recipe is not None:
+            lines.append(_pair("Training time:", "n/a" if self.seconds is None else f"{self.seconds:.1f} s",
+                               "Recipe:" if recipe else "", recipe or ""))
         lines += [thin, f"{'learned entry':<16}{'value':>14}{'std err':>12}{'95 % interval':>30}", thin]
         if not self.entries:
             lines.append("(no learnable entries of J, R or G)")
