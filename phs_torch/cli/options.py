@@ -19,8 +19,8 @@ SHARED_OPTIONS: list[tuple[str, Any, Any, str]] = [
     ("level", float, 0.95, "central probability of the band: 0.95 is the 2.5 % to 97.5 % quantiles"),
     ("structure_posterior", Literal["auto", "none", "laplace"], "auto",
      "none: every sample keeps the learned J/R; laplace: J/R drawn per sample from a Laplace approximation "
-     "(exact models only; wider bands); auto: laplace for an identification file of a constant structure "
-     "(as sample_identified), none for a checkpoint"),
+     "(exact models only; wider bands); auto: laplace for a model of the one recipe (an identification file, or a "
+     "checkpoint of model.recipe: robust) with a constant structure (as sample_identified), none otherwise"),
     ("num_features", int | None, None, "random Fourier features per sample, even (default: phs_torch.sampling's, 2048)"),
     ("method", str, "dopri5", "torchdiffeq ODE solver, e.g. dopri5, dopri8, rk4, euler"),
     ("rtol", float | None, None,
