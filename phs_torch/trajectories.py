@@ -30,8 +30,10 @@ Every error is a ``ValueError`` that names the file and the key/column (and the 
 from __future__ import annotations
 
 import csv
+import difflib
 import math
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -105,14 +107,11 @@ _KNOWN_NAMES = ("t", "trajectory", "x", "u", "dx", "dx_var")
 def _check_unknown_columns(path: Path, unknown: list[str]) -> None:
     """Refuse columns that look like a misspelt known one (a case or separator slip, an edit or two away); warn
     about (and ignore) the others."""
-    import difflib
-    import warnings
-
     suspicious = []
     for name in unknown:
         key = re.sub(r"[\s_\-.]+(?=\d+$)", "", name.strip()).lower()  # u_0 -> u0, X 1 -> x1
         stem = re.sub(r"\d+$", "", key)
-        if key in _KNOWN_NAMES or _CSV_COLUMN.match(key) or stem in ("x", "u", "dx", "dx_var") or \
+        if key in _KNOWN_NAMES or stem in ("x", "u", "dx", "dx_var") or \
                 difflib.get_close_matches(key, ["t", "trajectory"], n=1, cutoff=0.55):
             suspicious.append(name)
     if suspicious:

@@ -10,5 +10,14 @@ from .identified import (
 )
 from .rollout import DEFAULT_LEVELS, TrajectoryBands, quantiles, sample_rollout
 
-__all__ = ["DEFAULT_LEVELS", "DEFAULT_WARN_DISTANCE", "DEFAULT_WARN_ENERGY", "TrajectoryBands", "band_structure_posterior", "quantiles",
-           "sample_identified", "sample_rollout", "warn_extrapolated_band"]
+__all__ = [
+    "DEFAULT_LEVELS",
+    "DEFAULT_WARN_DISTANCE",
+    "DEFAULT_WARN_ENERGY",
+    "TrajectoryBands",
+    "band_structure_posterior",
+    "quantiles",
+    "sample_identified",
+    "sample_rollout",
+    "warn_extrapolated_band",
+]

@@ -192,17 +192,16 @@ def sample_rollout(
     t = check_times(t, "t", min_points=1, dtype=ref.dtype, device=ref.device)
     if energy not in ("integrate", "evaluate", None):
         raise ValueError(f"`energy` must be 'integrate', 'evaluate' or None; got {energy!r}")
-    forcing = None if process_noise is None else _process_noise(process_noise, t, S, x0.shape[0], n)
+    forcing = None if process_noise is None else _process_noise(process_noise, t, S, x0.shape[0], n)  # (T, S, B, n)
     tf = samples.transform
     if tf is not None:  # integrate in the model's units and time (the tolerances mean the same in any units)
         samples, data_x0, x0, data_t, t = samples.in_model_units(), x0, tf.states(x0), t, tf.time(t)
         u = model_time_signal(u, samples.structure.m, tf.T)
         options = model_time_options(options, tf.T)
-        if forcing is not None:
-            forcing = RecordedInput(t, tf.derivatives(forcing.values.view(t.shape[0], S, -1, n)).reshape(t.shape[0], -1), "zoh")
+        forcing = None if forcing is None else tf.derivatives(forcing)
     field: SampleVectorField | _ForcedField = samples.vector_field(u, gradient)
-    if forcing is not None:
-        field = _ForcedField(field, forcing)
+    if forcing is not None:  # held over each output interval
+        field = _ForcedField(field, RecordedInput(t, forcing.reshape(t.shape[0], -1), "zoh"))
     start = x0.expand(S, *x0.shape).clone()  # (S, B, n)
     kw = dict(method=method, rtol=rtol, atol=atol, options=options)
     with torch.no_grad():
@@ -219,9 +218,8 @@ def sample_rollout(
     return TrajectoryBands.from_trajectories(t, traj, H, levels)
 
 
-def _process_noise(value: Any, t: Tensor, S: int, B: int, n: int) -> RecordedInput:
-    """The forcing ``(T, S, n)`` / ``(T, S, B, n)`` on the output times as a zero-order-hold signal of
-    ``(S, B, n)`` values (flattened)."""
+def _process_noise(value: Any, t: Tensor, S: int, B: int, n: int) -> Tensor:
+    """The forcing ``(T, S, n)`` / ``(T, S, B, n)`` on the output times, checked, as ``(T, S, B, n)``."""
     e = check_finite(as_tensor(value, "process_noise", dtype=t.dtype, device=t.device), "process_noise")
     if e.dim() == 3:
         e = e.unsqueeze(2).expand(-1, -1, B, -1)
@@ -230,7 +228,7 @@ def _process_noise(value: Any, t: Tensor, S: int, B: int, n: int) -> RecordedInp
                          f"{tuple(torch.as_tensor(value).shape)}")
     if t.shape[0] < 2:
         raise ValueError("`process_noise` needs at least two output times (it is held over the output intervals)")
-    return RecordedInput(t, e.reshape(t.shape[0], -1), "zoh")
+    return e
 
 
 class _ForcedField(torch.nn.Module):

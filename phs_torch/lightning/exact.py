@@ -40,6 +40,7 @@ from ..errors import ConfigError
 from ..models import ExactPHSModel
 from ..training import (
     NOISE_MODELS,
+    boundary_messages,
     coarse_fit,
     entry_disagreements,
     entry_values,
@@ -50,7 +51,6 @@ from ..training import (
     recipe_model,
     standardised_problem,
     start_entries,
-    warn_at_bounds,
 )
 from .base import PHSLightningModule
 from .progress import EvaluationBar
@@ -161,13 +161,9 @@ class ExactPHSLightningModule(PHSLightningModule):
             return
         hp, model, recipe = self.hparams, self._require_model(), self._recipe_state
         problem = recipe["problem"]
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            state, jacobian, evaluations = coarse_fit(problem, model.data_structure, recipe["jacobian"],
-                                                      coarse_points=hp.coarse_points, max_iter=hp.max_iter,
-                                                      tolerance=hp.tolerance)
-        for w in caught:  # (the first fit's own warnings, e.g. an unmoved loss, are the recipe's)
-            warnings.warn(str(w.message), UserWarning, stacklevel=2)
+        state, jacobian, evaluations = coarse_fit(problem, model.data_structure, recipe["jacobian"],
+                                                  coarse_points=hp.coarse_points, max_iter=hp.max_iter,
+                                                  tolerance=hp.tolerance)
         model.likelihood.set_covariance(problem.noise_covariance(jacobian))
         model.load_state_dict(state, strict=False)
         self.evaluations += evaluations
@@ -249,10 +245,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         """The robust recipe's checks (step 5): entries at a bound, entries the GP fit moved far from the pre-fit."""
         if self.recipe != "robust" or self.model is None:
             return
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            warn_at_bounds(self.model.structure)
-        messages = [str(w.message) for w in caught]
+        messages = boundary_messages(self.model.structure)
         if self._recipe_state is not None:
             messages += entry_disagreements(self.model.data_structure, self._recipe_state["prefit"],
                                             self.hparams.disagreement)

@@ -45,10 +45,10 @@ from .storage import (
 from .variational import fit_variational, variational_elbo_loss
 
 __all__ = [
-    "NOISE_MODELS",
-    "RecipeProblem",
     "AT_BOUND_RTOL",
     "IDENTIFICATION_FORMAT",
+    "NOISE_MODELS",
+    "RecipeProblem",
     "VARIATIONAL_DEFAULTS",
     "BasisPrior",
     "FitResult",
@@ -76,8 +76,8 @@ __all__ = [
     "identify",
     "laplace_structure",
     "lbfgs",
-    "marginal_closure",
     "load_identification",
+    "marginal_closure",
     "prefit_start",
     "prefit_structure",
     "read_identification_file",

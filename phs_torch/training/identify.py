@@ -22,12 +22,13 @@ from ..kernels import RadialKind
 from ..models import PolynomialBasis
 from ..structure import PHSStructure
 from ..validation import check_int, check_positive
-from .basis import BasisPrior, basis_marginal_loss, condition_on_basis
+from .basis import BasisPrior, condition_on_basis
 from .exact import fit_exact
 from .identification import Identification
 from .recipe import (
     NOISE_MODELS,
     NoiseModel,
+    attach_basis_prior,
     coarse_fit,
     entry_disagreements,
     entry_values,
@@ -70,9 +71,9 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             ``"derivatives"`` (the dense derivative covariance ``C_dd`` alone) or ``"diagonal"`` (the
             derivatives' marginal variances), each plus a learned i.i.d. part.
         noise_scale: ``"fixed"`` (the error model's covariance as it is) or ``"learned"`` (times a scale that
-            the marginal likelihood learns; it shrinks the scale to 0.2-0.45 and the bands then under-cover,
-            on the generalisation suite 80 % inside and 76 % outside at a nominal 95 %: the GP prior's bias
-            in H is not in the error model).
+            the marginal likelihood learns; on the generalisation suite it shrinks the scale well below 1 and
+            the bands then under-cover, inside and outside the training region, docs/generalisation.md: the GP
+            prior's bias in H is not in the error model).
         start: ``"prefit"`` (the polynomial-H pre-fit sets the learnable entries) or ``"given"`` (the
             structure's own values; the pre-fit still runs for its warnings and Jacobian).
         iterate: take the noise's Jacobian from the first GP fit (True) or from the pre-fit (False).
@@ -124,10 +125,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
                                                   max_iter=max_iter, tolerance=tolerance, prior=prior, iterate=iterate,
                                                   **options)
         model = recipe_model(problem, structure, jacobian, **options)
-        objective = None
-        if prior is not None:
-            model.basis_prior = prior
-            objective = lambda m: basis_marginal_loss(m, prior)  # noqa: E731
+        objective = attach_basis_prior(model, prior)
         model.load_state_dict(state, strict=False)
         fit = fit_exact(model, max_iter=max_iter, tolerance=tolerance, start="given", objective=objective)
         if prior is not None:

@@ -23,6 +23,7 @@ The steps, each a function here, each a default chosen by measurement on the gen
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -39,7 +40,7 @@ from .basis import BasisPrior, basis_marginal_loss, condition_on_basis
 from .exact import fit_exact
 from .prefit import PrefitResult, field_jacobian, prefit_structure, structure_parameters
 
-__all__ = ["NOISE_MODELS", "NoiseModel", "RecipeProblem", "coarse_fit", "entry_disagreements", "entry_values",
+__all__ = ["NOISE_MODELS", "NoiseModel", "RecipeProblem", "attach_basis_prior", "coarse_fit", "entry_disagreements", "entry_values",
            "hamiltonian_base_kernel", "recipe_model", "standardised_problem", "start_entries"]
 
 NoiseModel = Literal["errors_in_variables", "derivatives", "diagonal"]
@@ -149,7 +150,7 @@ def recipe_model(problem: RecipeProblem, structure: PHSStructure, jacobian: Tens
     model = ExactPHSModel(X, DX, StandardisedStructure(structure, problem.standardisation), U,
                           likelihood=DenseNoiseGaussianLikelihood(Sigma, learn_scale=noise_scale == "learned"),
                           base_kernel=hamiltonian_base_kernel(hamiltonian_kernel, X.shape[1], X))
-    with torch.no_grad():  # (exact measured derivatives: 1 % of the standardised derivatives' variance)
+    with torch.no_grad():  # the start: 1 % of the mean noise variance (of 1, the standardised scale, when it is 0)
         level = Sigma.diagonal().mean()  # (a float64 tensor: a Python float would pass through float32)
         model.likelihood.noise = 1e-2 * (level if level > 0 else torch.ones_like(level))
     return model
@@ -166,10 +167,7 @@ def coarse_fit(problem: RecipeProblem, structure: PHSStructure, jacobian: Tensor
     errors-in-variables noise; else ``jacobian`` as given) and its loss evaluations."""
     first = recipe_model(problem, structure, jacobian, problem.thinned_rows(coarse_points), noise_scale=noise_scale,
                          hamiltonian_kernel=hamiltonian_kernel)
-    objective = None
-    if prior is not None:  # its variances are trained with the model's hyperparameters
-        first.basis_prior = prior
-        objective = lambda m: basis_marginal_loss(m, prior)  # noqa: E731
+    objective = attach_basis_prior(first, prior)
     evaluations = fit_exact(first, max_iter=max_iter, tolerance=tolerance, check_bounds=False, start="given",
                             objective=objective).evaluations
     state = dict(first.state_dict())
@@ -178,6 +176,16 @@ def coarse_fit(problem: RecipeProblem, structure: PHSStructure, jacobian: Tensor
             condition_on_basis(first, prior)
         jacobian = field_jacobian(first._model_drift, problem.X)
     return state, jacobian, evaluations
+
+
+def attach_basis_prior(model: ExactPHSModel, prior: BasisPrior | None) -> Callable[[ExactPHSModel], Tensor] | None:
+    """Put a basis ``prior`` on ``model`` (its variances are then trained with the model's hyperparameters) and
+    return the objective of a fit, its marginal likelihood (:func:`~phs_torch.training.basis.basis_marginal_loss`);
+    None without a prior (the exact marginal likelihood)."""
+    if prior is None:
+        return None
+    model.basis_prior = prior
+    return lambda m: basis_marginal_loss(m, prior)
 
 
 def entry_values(structure: PHSStructure) -> dict[str, Tensor]:
