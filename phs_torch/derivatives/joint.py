@@ -75,12 +75,12 @@ def stationary_terms(kind: str, tau: Tensor, ell: Tensor, sf2: Tensor) -> tuple[
 
 
 def joint_posterior(kind: str, s: Tensor, y: Tensor, ell: Tensor, sf2: Tensor, s2: Tensor, c: Tensor) -> dict[str, Tensor]:
-    """Posterior means ``x, dx (n, N)`` and covariances ``Cxx, Cdx, Cdd (n, N, N)`` of a time-GP with
-    per-component hyperparameters ``(n,)`` at times ``s (N,)`` for data ``y (n, N)`` (one Cholesky
-    inverse and two products, see the module doc)."""
-    tau = s[:, None] - s[None, :]
+    """Posterior means ``x, dx (..., n, N)`` and covariances ``Cxx, Cdx, Cdd (..., n, N, N)`` of a time-GP with
+    per-component hyperparameters ``(n,)`` at times ``s (..., N)`` for data ``y (..., n, N)`` (one Cholesky
+    inverse and two products, see the module doc; leading batch dimensions, e.g. windows, broadcast)."""
+    tau = (s[..., :, None] - s[..., None, :]).unsqueeze(-3)
     K, D, K2 = stationary_terms(kind, tau, ell[:, None, None], sf2[:, None, None])
-    eye = torch.eye(s.numel(), dtype=s.dtype, device=s.device)
+    eye = torch.eye(s.shape[-1], dtype=s.dtype, device=s.device)
     s2b = s2[:, None, None]
     L = torch.linalg.cholesky(K + s2b * eye)
     W = torch.cholesky_inverse(L)

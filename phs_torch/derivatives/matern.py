@@ -27,14 +27,20 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .banded import BandedJoint, banded_joint_posterior
 from .estimate import DerivativeEstimate, assemble_estimate
 from .inputs import validated_trajectories
 from .joint import TimeGPJoint, joint_posterior, stationary_terms
+from .layout import segments
 
 __all__ = ["estimate_derivatives_matern"]
 
 _STARTS = (3.0, 10.0, 30.0)  # starting lengthscales, in sample steps
 _MAX_FIT_POINTS = 150
+_SEGMENT_STEP = 3  # windowed estimates: hyperparameters on segments of 3 x 150 points, every third one
+_SEGMENTS = 3
+_BAND_LENGTHSCALES = 3.0  # the band of the error model: 3 time-GP lengthscales (in sample steps), clamped
+_MIN_BAND, _MAX_BAND = 4, 32
 
 
 class _Hyper(torch.nn.Module):
@@ -101,15 +107,47 @@ def _fit_matern(s: Tensor, y: Tensor, max_iter: int, kind: str = "matern52") -> 
     return p
 
 
+def _fit_segments(s: Tensor, y: Tensor, max_iter: int, kind: str) -> _Hyper:
+    """Hyperparameters of a long trajectory: a fit (:func:`_fit_matern`) on each of up to three contiguous
+    segments of 450 points (every third point); per component the segment with the largest signal variance wins,
+    as in :func:`~phs_torch.derivatives.estimate_derivatives_windowed` (a quiet stretch would over-smooth the rest)."""
+    fits = []
+    for a, b in segments(s.numel(), _SEGMENT_STEP * _MAX_FIT_POINTS, _SEGMENTS):
+        p = _fit_matern(s[a:b:_SEGMENT_STEP], y[:, a:b:_SEGMENT_STEP], max_iter, kind)
+        fits.append({k: v.detach().clone() for k, v in p.state_dict().items()})
+    best = torch.stack([f["log_sf2"] for f in fits]).argmax(0)
+    out = _Hyper(y.shape[0], 1.0, s.dtype, s.device)
+    out.load_state_dict({k: torch.stack([fits[int(best[j])][k][j] for j in range(y.shape[0])]) for k in fits[0]})
+    return out
+
+
+def band_width(ell: Tensor, s: Tensor) -> int:
+    """The error model's band w for lengthscales ``ell (n,)`` at times ``s (N,)``: 3 lengthscales of the
+    longest component in median sample steps, clamped to [4, 32]."""
+    steps = float(ell.max() / (s[1:] - s[:-1]).median()) if s.numel() > 1 else 1.0
+    return int(min(max(math.ceil(_BAND_LENGTHSCALES * steps), _MIN_BAND), _MAX_BAND))
+
+
 def estimate_derivatives_matern(t: Any, x: Any, *, max_iter: int = 100, dtype: torch.dtype = torch.float64,
-                                kind: str = "matern52") -> tuple[DerivativeEstimate, TimeGPJoint]:
+                                kind: str = "matern52", window: int | None = None,
+                                band: int | None = None) -> tuple[DerivativeEstimate, TimeGPJoint | BandedJoint]:
     """Derivative estimates of the trajectories ``t`` (list of ``(N_k,)``) / ``x`` (list of ``(N_k, n)``) by a
     Matern time-GP (see the module doc; ``kind``: ``"matern52"`` or the smoother ``"matern72"``): the
-    :class:`DerivativeEstimate` (marginal variances and the per-component ``dx_cov``) and its
-    :class:`~phs_torch.derivatives.joint.TimeGPJoint`, in the data's units."""
+    :class:`DerivativeEstimate` (marginal variances and, without ``window``, the per-component ``dx_cov``) and its
+    joint error model, in the data's units: the dense :class:`~phs_torch.derivatives.joint.TimeGPJoint`, or with
+    ``window`` the :class:`~phs_torch.derivatives.banded.BandedJoint` of lags up to ``band`` (default
+    :func:`band_width` of the first trajectory), trajectories longer than ``window`` points computed in windows
+    (:func:`~phs_torch.derivatives.banded.banded_joint_posterior`, hyperparameters from :func:`_fit_segments`) in
+    O(N window^2) time and O(N band) memory."""
     if kind not in ("matern52", "matern72"):
         raise ValueError(f"`kind` must be 'matern52' or 'matern72'; got {kind!r}")
+    if window is not None and (isinstance(window, bool) or not isinstance(window, int) or window < 16):
+        raise ValueError(f"`window` must be None or an int >= 16; got {window!r}")
+    if band is not None and (isinstance(band, bool) or not isinstance(band, int) or band < 1):
+        raise ValueError(f"`band` must be None or a positive int; got {band!r}")
     ts, xs = validated_trajectories(t, x, dtype, None)
+    if window is not None:
+        return _windowed(ts, xs, max_iter, kind, window, band)
     smoothed, hypers, covs = [], [], []
     joint = TimeGPJoint([], [], [])
     for tk, xk in zip(ts, xs):
@@ -133,3 +171,39 @@ def estimate_derivatives_matern(t: Any, x: Any, *, max_iter: int = 100, dtype: t
         hypers.append({"lengthscale": T * ell, "outputscale": sd.square() * sf2, "noise": sd.square() * s2,
                        "mean": mu + sd * c})
     return assemble_estimate(ts, xs, smoothed, hypers, covs), joint
+
+
+def _windowed(ts: list[Tensor], xs: list[Tensor], max_iter: int, kind: str, window: int,
+              band: int | None) -> tuple[DerivativeEstimate, BandedJoint]:
+    """:func:`estimate_derivatives_matern` with ``window``: the banded error model of every trajectory."""
+    smoothed, hypers = [], []
+    joint = BandedJoint([], [], [], [])
+    for tk, xk in zip(ts, xs):
+        N = tk.shape[0]
+        a, b = segments(N, _SEGMENT_STEP * _MAX_FIT_POINTS, 1)[0]
+        T = tk[b - 1] - tk[a]  # the time unit: the span of the central segment (the whole when it is short)
+        mu, sd = xk.mean(0), xk.std(0)
+        sd = torch.where(sd > 0, sd, torch.ones_like(sd))
+        s, y = (tk - tk[0]) / T, ((xk - mu) / sd).mT.contiguous()
+        if N <= window:
+            step = -(-N // _MAX_FIT_POINTS)
+            p = _fit_matern(s[::step], y[:, ::step], max_iter, kind)
+        else:
+            p = _fit_segments(s, y, max_iter, kind)
+        with torch.no_grad():
+            ell, sf2, s2, c = p.values()
+            width = band if band is not None else band_width(ell, s)
+            if band is None and joint.xx:
+                width = joint.width  # one band for all trajectories (the first one's)
+            if 2 * width >= window:
+                raise ValueError(f"`window` ({window}) must exceed twice the error model's band ({width})")
+            mean, dmean, (xx, dx, xd, dd) = banded_joint_posterior(kind, s, y, ell, sf2, s2, c, width=width, window=window)
+        rate = sd / T
+        smoothed.append(((mu[:, None] + sd[:, None] * mean).mT, (sd.square()[:, None] * xx[..., 0]).mT.clamp_min(0),
+                         (rate[:, None] * dmean).mT, (rate.square()[:, None] * dd[..., 0]).mT.clamp_min(0)))
+        v = lambda a, b: (a * b)[:, None, None]
+        joint.xx.append(v(sd, sd) * xx), joint.dx.append(v(rate, sd) * dx)
+        joint.xd.append(v(sd, rate) * xd), joint.dd.append(v(rate, rate) * dd)
+        hypers.append({"lengthscale": T * ell, "outputscale": sd.square() * sf2, "noise": sd.square() * s2,
+                       "mean": mu + sd * c})
+    return assemble_estimate(ts, xs, smoothed, hypers, None), joint

@@ -209,6 +209,10 @@ class PHSKernel(Kernel):
         blocks = self._blocks(x1, x2, diag, left=True, right=True)
         return blocks.diagonal(dim1=-2, dim2=-1).reshape(*blocks.shape[:-3], -1)  # (..., N n)
 
+    def paired_blocks(self, x1: Tensor, x2: Tensor) -> Tensor:
+        """cov(f(x1_b), f(x2_b)) at paired states ``x1, x2 (..., B, n)``: ``(..., B, n, n)`` blocks."""
+        return self._blocks(x1, x2, diag=True, left=True, right=True)
+
     # ---------------------------------------------------------------- covariances involving H
     def hamiltonian_covariance(self, x1: Tensor, x2: Tensor, diag: bool = False) -> Tensor:
         """cov(H(x1), H(x2)) = k(x1, x2): ``(..., N1, N2)``, or ``(..., N)`` with ``diag``."""

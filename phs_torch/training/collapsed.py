@@ -16,7 +16,9 @@ warm start for minibatch training on more. gpytorch's ``InducingPointKernel`` (S
 it assumes inducing values of the observed function itself, not of H. With a
 :class:`~phs_torch.noise.RegressionNoise` (learned per-row variances, AR(p) equation error) the
 statistics are those of the whitened rows (:mod:`phs_torch.training.whitened`) and the noise is
-learned with the rest.
+learned with the rest. With a :class:`~phs_torch.noise.BandedNoise` (the banded errors-in-variables noise of
+long trajectories, plus the likelihood's learned homoscedastic part) the rows are whitened point by point by its
+block innovations filter (:func:`~phs_torch.training.whitened.banded_statistics`).
 """
 
 from __future__ import annotations
@@ -34,14 +36,14 @@ from torch.utils.data import TensorDataset
 from ..data import PHSData
 from ..likelihoods import learned_noise_covar
 from ..models import VariationalPHSModel
-from ..noise import RegressionNoise
+from ..noise import BandedNoise, RegressionNoise
 from ..validation import check_int, check_positive
 from .lbfgs import lbfgs
 from .multistart import best_of_starts
 from .optimizers import split_variational_parameters
 from .datasets import dataset_tensors
 from .results import FitResult, restore_best_point, warn_if_unmoved
-from .whitened import whitened_statistics
+from .whitened import banded_statistics, whitened_statistics
 
 __all__ = ["collapsed_bound", "collapsed_warm_start", "fit_collapsed", "set_optimal_variational_distribution",
            "trajectory_ids"]
@@ -106,8 +108,18 @@ def _set_optimal_q(model: VariationalPHSModel, s: dict[str, Tensor]) -> None:
 
 
 def _noise_statistics(model: VariationalPHSModel, x: Tensor, y: Tensor, noise: Tensor | None, chunk: int,
-                      regression_noise: RegressionNoise | None, trajectory: Tensor | None) -> dict[str, Tensor]:
-    """The bound's statistics with the likelihood's noise, or with a regression noise (whitened rows)."""
+                      regression_noise: RegressionNoise | None, trajectory: Tensor | None,
+                      banded_noise: BandedNoise | None = None) -> dict[str, Tensor]:
+    """The bound's statistics with the likelihood's noise, with a regression noise (whitened rows), or with a
+    banded noise plus the likelihood's learned part (whitened points; the known ``noise`` is in the band)."""
+    if banded_noise is not None:
+        if regression_noise is not None:
+            raise ValueError("`banded_noise` and `regression_noise` cannot be combined (each is the whole noise model)")
+        if banded_noise.band.shape[0] != x.shape[0] or banded_noise.band.shape[-1] != model.n:
+            raise ValueError(f"`banded_noise` is for {banded_noise.band.shape[0]} rows of {banded_noise.band.shape[-1]} "
+                             f"outputs; the data have {x.shape[0]} rows of {model.n}")
+        white = learned_noise_covar(model.likelihood).noise.reshape(-1)[0]
+        return banded_statistics(model, x, y, banded_noise.band, banded_noise.position, 1.0, white, chunk)
     noise = torch.zeros_like(y) if noise is None else noise
     if regression_noise is None:
         return _statistics(model, x, y, noise, chunk)
@@ -119,22 +131,24 @@ def _noise_statistics(model: VariationalPHSModel, x: Tensor, y: Tensor, noise: T
 
 def collapsed_bound(model: VariationalPHSModel, x: Tensor, y: Tensor, noise: Tensor | None = None,
                     chunk: int = CHUNK, *, regression_noise: RegressionNoise | None = None,
-                    trajectory: Tensor | None = None) -> Tensor:
+                    trajectory: Tensor | None = None, banded_noise: BandedNoise | None = None) -> Tensor:
     """The collapsed ELBO per output for states ``x (N, n)``, targets ``y (N, n)``, known noise
     variances ``noise (N, n)`` (default 0): differentiable in all hyperparameters and Z. With a
     ``regression_noise`` (and the rows' ``trajectory`` ids, default one trajectory) its learned rows and AR
-    equation error replace the likelihood's noise (:mod:`phs_torch.training.whitened`)."""
-    return _bound(_noise_statistics(model, x, y, noise, chunk, regression_noise, trajectory), y)
+    equation error replace the likelihood's noise (:mod:`phs_torch.training.whitened`); with a ``banded_noise``
+    the noise is its covariance plus the likelihood's learned homoscedastic part."""
+    return _bound(_noise_statistics(model, x, y, noise, chunk, regression_noise, trajectory, banded_noise), y)
 
 
 @torch.no_grad()
 def set_optimal_variational_distribution(model: VariationalPHSModel, x: Tensor, y: Tensor,
                                          noise: Tensor | None = None, chunk: int = CHUNK, *,
                                          regression_noise: RegressionNoise | None = None,
-                                         trajectory: Tensor | None = None) -> None:
+                                         trajectory: Tensor | None = None,
+                                         banded_noise: BandedNoise | None = None) -> None:
     """Set q(v) to the optimum :math:`N(B^{-1} A \\Sigma^{-1} y, B^{-1})` for the current hyperparameters
-    (and regression noise, as in :func:`collapsed_bound`)."""
-    _set_optimal_q(model, _noise_statistics(model, x, y, noise, chunk, regression_noise, trajectory))
+    (and regression or banded noise, as in :func:`collapsed_bound`)."""
+    _set_optimal_q(model, _noise_statistics(model, x, y, noise, chunk, regression_noise, trajectory, banded_noise))
 
 
 def trajectory_ids(dataset: object, trajectory: Tensor | None, N: int, device: torch.device) -> Tensor:
@@ -152,7 +166,8 @@ def trajectory_ids(dataset: object, trajectory: Tensor | None, N: int, device: t
 def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset | PHSData, *, max_iter: int = 200,
                   tolerance: float = 1e-9, chunk: int = CHUNK,
                   starts: Sequence[Callable[[VariationalPHSModel], None]] | None = None,
-                  regression_noise: RegressionNoise | None = None, trajectory: Tensor | None = None) -> FitResult:
+                  regression_noise: RegressionNoise | None = None, trajectory: Tensor | None = None,
+                  banded_noise: BandedNoise | None = None) -> FitResult:
     """Maximise the collapsed bound over kernel hyperparameters, J/R entries, noise and Z with
     L-BFGS (full data, deterministic), then set q(v) to its optimum.
 
@@ -168,6 +183,9 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset | PHSData, 
             known part). Needs the rows in time order within each trajectory.
         trajectory: ``(N,)`` trajectory id of each row (for ``regression_noise``); default those of a
             ``PHSData``, else one trajectory.
+        banded_noise: a :class:`~phs_torch.noise.BandedNoise` (the banded errors-in-variables noise of the rows,
+            e.g. from the one recipe) plus the likelihood's learned homoscedastic part, instead of the known
+            variances plus that part.
 
     Returns:
         :class:`FitResult` with ``loss`` the negative final bound per output; the model is left in
@@ -180,7 +198,9 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset | PHSData, 
     chunk = check_int(chunk, "chunk")
     if regression_noise is not None and not isinstance(regression_noise, RegressionNoise):
         raise TypeError(f"`regression_noise` must be a RegressionNoise; got {type(regression_noise).__name__}")
-    if starts and regression_noise is not None:
+    if banded_noise is not None and not isinstance(banded_noise, BandedNoise):
+        raise TypeError(f"`banded_noise` must be a BandedNoise; got {type(banded_noise).__name__}")
+    if starts and (regression_noise is not None or banded_noise is not None):
         raise ValueError("`starts` and `regression_noise` cannot be combined (a start would not reset the noise); "
                          "call fit_collapsed once per start")
     if starts:
@@ -204,7 +224,7 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset | PHSData, 
     def closure() -> Tensor:
         opt.zero_grad()
         loss = -collapsed_bound(model, x, model.regression_targets(x, dx, u), noise, chunk,
-                                regression_noise=regression_noise, trajectory=ids)
+                                regression_noise=regression_noise, trajectory=ids, banded_noise=banded_noise)
         if not torch.isfinite(loss):
             raise FloatingPointError("the collapsed bound became non-finite; check the data scale")
         loss.backward()
@@ -224,7 +244,7 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset | PHSData, 
     warn_if_unmoved(losses, "fit_collapsed")
     with torch.no_grad():  # one pass over the data gives both q(v) and the final bound (it does not depend on q)
         y = model.regression_targets(x, dx, u)
-        stats = _noise_statistics(model, x, y, noise, chunk, regression_noise, ids)
+        stats = _noise_statistics(model, x, y, noise, chunk, regression_noise, ids, banded_noise)
         _set_optimal_q(model, stats)
         final = -float(_bound(stats, y))
     model.eval()

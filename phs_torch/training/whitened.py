@@ -11,17 +11,30 @@ so the likelihood is unchanged); these are linear functionals of H too, with
 :math:`\tilde k_t = \sum_{j,l} w_{t,j} w_{t,l} k_{ii}(x_{t-j}, x_{t-l})` and noise variance
 :math:`\nu_i v_{k_t}/v_p + \sum_j w_{t,j}^2 \sigma^2_{t-j,i}` (the known part's diagonal, see
 :mod:`phs_torch.noise.regression`). Rows are processed in chunks, each with the p rows before it.
+
+With the banded errors-in-variables noise of long trajectories (:mod:`phs_torch.noise.banded`) the whole point
+is whitened instead: :math:`\tilde y_t = \sum_{d=0}^w W_{t,d}\, y_{t-d}` (n outputs, unit noise),
+:math:`\tilde a_t = \sum_d a_{t-d} W_{t,d}^\top`, prior covariance
+:math:`\sum_{d,e} W_{t,d} K(x_{t-d}, x_{t-e}) W_{t,e}^\top` (of which the bound needs the trace) and
+:math:`\log|\Sigma| = \sum_t \log|D_t|` (:func:`banded_rows`, :func:`banded_statistics`). The collapsed bound
+with these statistics is that of the noise :math:`c\, S + \sigma_0^2 I` (Titsias 2009 with a correlated
+Gaussian noise, whose trace term is :math:`\mathrm{tr}\,\Sigma^{-1}(K - Q)`).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from ..models import VariationalPHSModel
-from ..noise import RegressionNoise
+from ..noise import RegressionNoise, block_innovations
 
-__all__ = ["whitened_statistics"]
+__all__ = ["BandedRows", "banded_rows", "banded_statistics", "whitened_statistics"]
+
+#: entries of the per-chunk band matrices ((w + 1) n)^2 per row: bounds the chunk of :func:`banded_statistics`
+_BAND_ENTRIES = 1 << 23
 
 
 def _padded(v: Tensor, p: int) -> Tensor:
@@ -85,4 +98,66 @@ def whitened_statistics(model: VariationalPHSModel, x: Tensor, y: Tensor, known:
         yiy = yiy + (yv * yv / sig).sum()
         logdet = logdet + sig.log().sum()
         trace = trace + ((kp - Ac.pow(2).sum(0)) / sig).sum()
+    return {"L": L, "AiA": AiA, "Aiy": Aiy, "yiy": yiy, "logdet": logdet, "trace": trace}
+
+
+class BandedRows(NamedTuple):
+    """Whitened rows ``a..b`` of the banded noise: ``A (M, B, n)`` (:math:`\tilde a_t`), ``y (B, n)``
+    (:math:`\tilde y_t`), ``prior (B,)`` (the trace of the whitened prior covariance of each point) and
+    ``logdet (B,)`` (:math:`\log|D_t|`)."""
+
+    A: Tensor
+    y: Tensor
+    prior: Tensor
+    logdet: Tensor
+
+
+def banded_rows(model: VariationalPHSModel, L: Tensor, x: Tensor, y: Tensor, band: Tensor, position: Tensor,
+                scale: Tensor | float, white: Tensor | float, rows: Tensor) -> BandedRows:
+    """The whitened ``rows (B,)`` (indices into the N rows; each reads its w predecessors in its trajectory) of
+    states ``x (N, n)``, targets ``y (N, n)``, the noise ``scale * band + white * I`` (``band (N, w + 1, n, n)``,
+    ``position (N,)`` in the trajectory) and the inducing factor ``L (M, M)``; see the module doc."""
+    kernel = model.covar_module
+    Z = model.variational_strategy.inducing_points
+    n, w = kernel.n, band.shape[1] - 1
+    W, logdet = block_innovations(band, position, scale, white, rows)  # (B, w + 1, n, n), (B,)
+    lag = torch.arange(w + 1, device=x.device)
+    src = rows[:, None] - torch.minimum(lag, position[rows][:, None])  # (B, w + 1); weight 0 past the start
+    need, local = torch.unique(src, return_inverse=True)
+    A = torch.linalg.solve_triangular(L, kernel.hamiltonian_cross_covariance(Z, x[need]), upper=False)
+    A = A.view(A.shape[0], -1, n)  # (M, U, n)
+    At = sum(torch.einsum("mbj,bij->mbi", A[:, local[:, d]], W[:, d]) for d in range(w + 1))
+    yt = sum(torch.einsum("bij,bj->bi", W[:, d], y[src[:, d]]) for d in range(w + 1))
+    # the trace of sum_{d,e} W_d K(x_{t-d}, x_{t-e}) W_e^T: the pairs d <= e in one batched kernel call
+    d_idx, e_idx = torch.triu_indices(w + 1, w + 1, device=x.device)
+    K = kernel.paired_blocks(x[src[:, d_idx]].reshape(-1, n), x[src[:, e_idx]].reshape(-1, n))
+    K = K.view(rows.shape[0], -1, n, n)  # (B, P, n, n)
+    eye = torch.eye(n, dtype=K.dtype, device=K.device)  # K_ff with the strategy's jitter, as predictions add it
+    K = K + model.variational_strategy.jitter_val * (d_idx == e_idx).to(K.dtype)[:, None, None] * eye
+    terms = (W[:, d_idx] @ K * W[:, e_idx]).sum((-1, -2))  # tr(W_d K_de W_e^T) per pair
+    prior = (terms * torch.where(d_idx == e_idx, 1.0, 2.0).to(terms.dtype)).sum(-1)
+    return BandedRows(At, yt, prior, logdet)
+
+
+def banded_statistics(model: VariationalPHSModel, x: Tensor, y: Tensor, band: Tensor, position: Tensor,
+                      scale: Tensor | float, white: Tensor | float, chunk: int) -> dict[str, Tensor]:
+    """The bound's statistics (the keys of :func:`~phs_torch.training.collapsed.collapsed_bound`'s) with the
+    banded noise ``scale * band + white * I`` (:func:`banded_rows`) over all N rows, in chunks of at most ``chunk``
+    rows (fewer when the band is wide), differentiable in everything learned."""
+    Z = model.variational_strategy.inducing_points
+    M = Z.shape[0]
+    L = model.variational_strategy.inducing_factor(Z)
+    width = (band.shape[1] * band.shape[2]) ** 2
+    step = max(64, min(chunk, _BAND_ENTRIES // width))
+    AiA, Aiy = y.new_zeros(M, M), y.new_zeros(M)
+    yiy = logdet = trace = torch.zeros((), dtype=y.dtype, device=y.device)
+    for a in range(0, x.shape[0], step):
+        r = banded_rows(model, L, x, y, band, position, scale, white,
+                        torch.arange(a, min(x.shape[0], a + step), device=x.device))
+        A = r.A.reshape(M, -1)
+        AiA = AiA + A @ A.T
+        Aiy = Aiy + A @ r.y.reshape(-1)
+        yiy = yiy + r.y.square().sum()
+        logdet = logdet + r.logdet.sum()
+        trace = trace + r.prior.sum() - A.square().sum()
     return {"L": L, "AiA": AiA, "Aiy": Aiy, "yiy": yiy, "logdet": logdet, "trace": trace}
