@@ -4,7 +4,7 @@ time, the joint posterior of smoothed states and derivatives (SE or Matern-5/2 t
 estimate with its error model), and the
 standardised units of second-order data."""
 
-from .banded import BandedJoint, banded_joint_posterior
+from .banded import DEFAULT_BAND, BandedJoint, banded_joint_posterior
 from .autocorrelation import smoothing_autocorrelation_time
 from .error_model import TIME_KERNELS, TimeKernel, estimate_with_error_model
 from .estimate import DerivativeEstimate
@@ -16,6 +16,7 @@ from .units import SecondOrderUnits
 from .windowed import estimate_derivatives_windowed
 
 __all__ = [
+    "DEFAULT_BAND",
     "BandedJoint",
     "banded_joint_posterior",
     "DerivativeEstimate",

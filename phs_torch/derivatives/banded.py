@@ -23,7 +23,11 @@ from torch import Tensor
 from .joint import TimeGPJoint, joint_posterior
 from .layout import window_layout
 
-__all__ = ["BandedJoint", "banded_joint_posterior", "lags_of"]
+__all__ = ["DEFAULT_BAND", "BandedJoint", "banded_joint_posterior", "lags_of"]
+
+#: the band kept when a dense joint error model is cut to one (lags; the windowed estimator chooses its own from
+#: the time-GP's lengthscales, :func:`~phs_torch.derivatives.matern.band_width`)
+DEFAULT_BAND = 16
 
 
 def lags_of(C: Tensor, width: int) -> Tensor:

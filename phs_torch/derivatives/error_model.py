@@ -16,6 +16,7 @@ from typing import Any, Literal
 
 from .estimate import DerivativeEstimate
 from .exact import estimate_derivatives
+from .banded import BandedJoint
 from .joint import TimeGPJoint, se_joint
 from .matern import estimate_derivatives_matern
 from .measured import measured_derivatives
@@ -27,14 +28,23 @@ TIME_KERNELS: tuple[str, ...] = ("matern52", "matern72", "se")
 
 
 def estimate_with_error_model(t: Any, x: Any, *, time_kernel: TimeKernel = "matern52", dx: Any = None,
-                              dx_var: Any = None) -> tuple[DerivativeEstimate, TimeGPJoint | None]:
+                              dx_var: Any = None, window: int | None = None,
+                              band: int | None = None) -> tuple[DerivativeEstimate, TimeGPJoint | BandedJoint | None]:
     """``(estimate, joint)`` of the trajectories ``t`` (``(N,)`` or a list of ``(N_k,)``) and ``x`` (``(N, n)`` or a
     list of ``(N_k, n)``), in the data's units (see the module doc); with measured ``dx`` (and their variances
-    ``dx_var``: None for exact, a scalar, or like ``x``) the estimate holds them and ``joint`` is None."""
+    ``dx_var``: None for exact, a scalar, or like ``x``) the estimate holds them and ``joint`` is None. With
+    ``window`` (Matern kernels) the joint is the :class:`~phs_torch.derivatives.BandedJoint` of lags up to ``band``,
+    long trajectories in windows (:func:`~phs_torch.derivatives.estimate_derivatives_matern`): the error model of
+    large data, linear in N."""
     if time_kernel not in TIME_KERNELS:
         raise ValueError(f"`time_kernel` must be one of {TIME_KERNELS}; got {time_kernel!r}")
     if dx is not None:
         return measured_derivatives(t, x, dx, dx_var), None
+    if window is not None:
+        if time_kernel == "se":
+            raise ValueError("`window`: the banded error model needs a Matern time kernel ('matern52' or 'matern72'); "
+                             "got time_kernel='se'")
+        return estimate_derivatives_matern(t, x, kind=time_kernel, window=window, band=band)
     if time_kernel == "se":
         estimate = estimate_derivatives(t, x)
         return estimate, se_joint(estimate)

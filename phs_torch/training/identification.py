@@ -11,7 +11,7 @@ from torch import Tensor
 
 from ..derivatives import DerivativeEstimate
 from ..dynamics import InputSignal
-from ..models import ExactPHSModel
+from ..models import ExactPHSModel, VariationalPHSModel
 from ..structure import PHSStructure, Standardisation
 from .laplace import StructurePosterior, entry_standard_errors, laplace_structure
 
@@ -20,11 +20,11 @@ __all__ = ["Identification"]
 
 @dataclass
 class Identification:
-    """A fitted system: the exact ``model`` (standardised inside, its ``transform`` the ``standardisation``: it
+    """A fitted system: the exact or variational ``model`` (standardised inside, its ``transform`` the ``standardisation``: it
     predicts in the data's units), the user's ``structure`` (learned entries read as usual), the derivative ``estimate``, ``warnings``, ``seconds`` and
     ``info`` (stage timings, evaluations, final loss). Predictions are in the data's units."""
 
-    model: ExactPHSModel
+    model: ExactPHSModel | VariationalPHSModel
     structure: PHSStructure
     standardisation: Standardisation
     estimate: DerivativeEstimate
@@ -36,7 +36,12 @@ class Identification:
     def structure_posterior(self) -> StructurePosterior:
         """The Laplace approximation of the learned J/R entries (:func:`~phs_torch.training.laplace_structure`,
         constant structures), computed once for the fitted model and kept (the bands and the standard errors
-        share it). Raises ValueError for a state-dependent structure or a Hessian that is not positive definite."""
+        share it). Raises ValueError for a state-dependent structure, a Hessian that is not positive definite or
+        a variational model (whose J/R are point estimates: the Laplace approximation is the exact marginal
+        likelihood's)."""
+        if not isinstance(self.model, ExactPHSModel):
+            raise ValueError("the J/R posterior (Laplace approximation) needs the exact model's marginal likelihood; "
+                             "a variational identification keeps point J/R entries")
         if self._posterior is None:
             self._posterior = laplace_structure(self.model)
         return self._posterior

@@ -6,6 +6,13 @@ error model, standardised units kept on the model as its transform, the polynomi
 identifiability warnings, the errors-in-variables noise with a first fit on a thinned subset and the fit on all
 rows, and the bound and disagreement warnings. Every default was chosen by measurement on the generalisation
 suite (``experiments/generalisation.py``).
+
+``model="variational"`` runs the same steps for large data: the time-GP's error model kept within a band of
+lags (windows of ``window`` points, :func:`~phs_torch.derivatives.estimate_with_error_model`), the same
+standardisation, pre-fit and first exact fit on a thinned subset, then a
+:class:`~phs_torch.models.VariationalPHSModel` with ``num_inducing`` inducing values of H, fitted by the
+collapsed bound (:func:`~phs_torch.training.fit_collapsed`) with the banded errors-in-variables noise
+(:mod:`phs_torch.noise.banded`), in O(N) time and memory.
 """
 
 from __future__ import annotations
@@ -19,10 +26,14 @@ from torch import Tensor
 
 from ..derivatives import TIME_KERNELS, TimeKernel, estimate_with_error_model
 from ..kernels import RadialKind
+from torch.utils.data import TensorDataset
+
 from ..models import PolynomialBasis
 from ..structure import PHSStructure
 from ..validation import check_int, check_positive
 from .basis import BasisPrior, condition_on_basis
+from .bounds import warn_at_bounds
+from .collapsed import fit_collapsed
 from .exact import fit_exact
 from .identification import Identification
 from .recipe import (
@@ -35,6 +46,7 @@ from .recipe import (
     recipe_model,
     standardised_problem,
     start_entries,
+    variational_recipe_model,
 )
 
 __all__ = ["Identification", "identify"]  # (Identification lives in .identification)
@@ -45,7 +57,9 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
              time_kernel: TimeKernel = "matern52", noise: NoiseModel = "errors_in_variables", start: Literal["prefit", "given"] = "prefit",
              iterate: bool = True, basis_degree: int | None = None, basis_variance: float = 1e4,
              learn_basis_variance: bool = False, noise_scale: Literal["fixed", "learned"] = "fixed",
-             hamiltonian_kernel: RadialKind = "se", dx: Any = None, dx_var: Any = None) -> Identification:
+             hamiltonian_kernel: RadialKind = "se", dx: Any = None, dx_var: Any = None,
+             model: Literal["exact", "variational"] = "exact", num_inducing: int = 256, window: int = 256,
+             band: int | None = None) -> Identification:
     """Identify H and the learnable entries of ``structure`` from trajectories (see the module doc).
 
     Args:
@@ -62,6 +76,11 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             a scalar, or like ``x``), instead of the time-GP's (:func:`~phs_torch.derivatives.measured_derivatives`).
             The states then enter as measured, and the noise is the variances (diagonal) plus the learned i.i.d.
             part: ``time_kernel``, ``noise`` and ``iterate`` do not apply.
+        model: ``"exact"`` (the exact GP, up to a few thousand rows) or ``"variational"`` (large data, see the
+            module doc; no basis prior).
+        num_inducing: inducing values of H of the variational model (k-means centres of the smoothed states).
+        window, band: the variational model's time-GP windows (points) and error-model band (lags; default 3
+            time-GP lengthscales, clamped to [4, 32]).
 
     The levers of the recipe (each measured on the generalisation suite, which chose the defaults; docs/generalisation.md):
         time_kernel: ``"matern52"`` (default), ``"matern72"`` (smoother: derivative variances less
@@ -103,6 +122,17 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         raise ValueError(f"`noise_scale` must be 'fixed' or 'learned'; got {noise_scale!r}")
     if start not in ("prefit", "given"):
         raise ValueError(f"`start` must be 'prefit' or 'given'; got {start!r}")
+    if model not in ("exact", "variational"):
+        raise ValueError(f"`model` must be 'exact' or 'variational'; got {model!r}")
+    variational = model == "variational"
+    if variational:
+        num_inducing = check_int(num_inducing, "num_inducing")
+        if basis_degree is not None:
+            raise ValueError("`basis_degree`: the variational model takes no basis prior (use model='exact')")
+        if noise_scale != "fixed":
+            raise ValueError("`noise_scale`: the variational model keeps the error model's covariance fixed")
+        if time_kernel == "se" and dx is None:
+            raise ValueError("`time_kernel`: the variational model's banded error model needs a Matern time kernel")
     if basis_degree is not None:
         basis_degree = check_int(basis_degree, "basis_degree")
     basis_variance = check_positive(basis_variance, "basis_variance")
@@ -110,7 +140,8 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
     info: dict[str, Any] = {}
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        estimate, joint = estimate_with_error_model(t, x, time_kernel=time_kernel, dx=dx, dx_var=dx_var)
+        estimate, joint = estimate_with_error_model(t, x, time_kernel=time_kernel, dx=dx, dx_var=dx_var,
+                                                    window=window if variational else None, band=band)
         problem = standardised_problem(estimate, joint, U, structure, noise)
         info["t_derivatives"] = time.perf_counter() - began
         prefit = start_entries(problem, structure, degree=degree, warn_rel_std=warn_rel_std, start=start)
@@ -124,20 +155,28 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         state, jacobian, evaluations = coarse_fit(problem, structure, prefit.jacobian, coarse_points=coarse_points,
                                                   max_iter=max_iter, tolerance=tolerance, prior=prior, iterate=iterate,
                                                   **options)
-        model = recipe_model(problem, structure, jacobian, **options)
-        objective = attach_basis_prior(model, prior)
-        model.load_state_dict(state, strict=False)
-        fit = fit_exact(model, max_iter=max_iter, tolerance=tolerance, start="given", objective=objective)
+        if variational:
+            fitted, banded = variational_recipe_model(problem, structure, jacobian, state, num_inducing=num_inducing,
+                                                      hamiltonian_kernel=hamiltonian_kernel)
+            U_rows = problem.U if problem.U is not None else problem.X.new_zeros(problem.num_points, 0)
+            rows = TensorDataset(problem.X, problem.DX, U_rows, torch.zeros_like(problem.X))
+            fit = fit_collapsed(fitted, rows, max_iter=max_iter, tolerance=tolerance, banded_noise=banded)
+            warn_at_bounds(fitted.structure)
+        else:
+            fitted = recipe_model(problem, structure, jacobian, **options)
+            objective = attach_basis_prior(fitted, prior)
+            fitted.load_state_dict(state, strict=False)
+            fit = fit_exact(fitted, max_iter=max_iter, tolerance=tolerance, start="given", objective=objective)
         if prior is not None:
-            condition_on_basis(model, prior)
-            del model.basis_prior  # the fitted variances live on in the weights' posterior covariance
+            condition_on_basis(fitted, prior)
+            del fitted.basis_prior  # the fitted variances live on in the weights' posterior covariance
             info["basis_variances"] = prior.variances().detach().tolist()
         info.update(evaluations=evaluations + fit.evaluations, loss=fit.loss, t_prefit=prefit.seconds)
         messages += entry_disagreements(structure, prefit_values, disagreement)  # (fit_exact warned about bounds)
     messages = [str(w.message) for w in caught] + messages
     for message in dict.fromkeys(messages):
         warnings.warn(message, UserWarning, stacklevel=2)
-    return Identification(model, structure, problem.standardisation, estimate, list(dict.fromkeys(messages)),
+    return Identification(fitted, structure, problem.standardisation, estimate, list(dict.fromkeys(messages)),
                           time.perf_counter() - began, info)
 
 

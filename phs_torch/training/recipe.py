@@ -31,17 +31,23 @@ import torch
 from gpytorch.kernels import Kernel, MaternKernel, ScaleKernel
 from torch import Tensor
 
-from ..derivatives import DerivativeEstimate, TimeGPJoint
+from ..derivatives import DEFAULT_BAND, BandedJoint, DerivativeEstimate, TimeGPJoint
 from ..kernels import RadialKind
-from ..models import ExactPHSModel
-from ..noise import DenseNoiseGaussianLikelihood, errors_in_variables_covariance
+from ..models import ExactPHSModel, VariationalPHSModel, select_inducing_points
+from ..noise import (
+    BandedNoise,
+    DenseNoiseGaussianLikelihood,
+    errors_in_variables_band,
+    errors_in_variables_covariance,
+    trajectory_positions,
+)
 from ..structure import PHSStructure, Standardisation, StandardisedStructure, entry_labels, standardisation_from_data
 from .basis import BasisPrior, basis_marginal_loss, condition_on_basis
 from .exact import fit_exact
 from .prefit import PrefitResult, field_jacobian, prefit_structure, structure_parameters
 
 __all__ = ["NOISE_MODELS", "NoiseModel", "RecipeProblem", "attach_basis_prior", "coarse_fit", "entry_disagreements", "entry_values",
-           "hamiltonian_base_kernel", "recipe_model", "standardised_problem", "start_entries"]
+           "hamiltonian_base_kernel", "recipe_model", "standardised_problem", "start_entries", "variational_recipe_model"]
 
 NoiseModel = Literal["errors_in_variables", "derivatives", "diagonal"]
 NOISE_MODELS: tuple[str, ...] = ("errors_in_variables", "derivatives", "diagonal")
@@ -52,16 +58,18 @@ class RecipeProblem:
     """The standardised regression problem (step 2): the data-unit ``estimate`` and ``joint`` error model (None
     for measured derivatives), the ``standardisation``, the standardised states ``X``, derivatives ``DX`` and
     derivative variances ``var`` ``(N, n)``, the inputs ``U (N, m)`` (None without), the standardised joint
-    ``joint_std`` and the ``noise`` model (``"diagonal"`` whenever there is no joint)."""
+    ``joint_std`` and the ``noise`` model (``"diagonal"`` whenever there is no joint). The joint error model is
+    dense (:class:`~phs_torch.derivatives.TimeGPJoint`, for the exact model) or banded
+    (:class:`~phs_torch.derivatives.BandedJoint`, long trajectories, for the variational model)."""
 
     estimate: DerivativeEstimate
-    joint: TimeGPJoint | None
+    joint: TimeGPJoint | BandedJoint | None
     standardisation: Standardisation
     X: Tensor
     DX: Tensor
     U: Tensor | None
     var: Tensor
-    joint_std: TimeGPJoint | None
+    joint_std: TimeGPJoint | BandedJoint | None
     noise: NoiseModel
 
     @property
@@ -74,6 +82,8 @@ class RecipeProblem:
         field's ``jacobian (N, n, n)`` (``"derivatives"``: without it, :math:`C_{dd}` alone)."""
         if self.noise == "diagonal":
             Sigma = torch.diag(self.var.reshape(-1))
+        elif isinstance(self.joint_std, BandedJoint):
+            return self.banded_noise(jacobian).dense(rows)
         else:
             Sigma = errors_in_variables_covariance(self.joint_std, jacobian if self.noise == "errors_in_variables" else None)
         if rows is None:
@@ -81,6 +91,20 @@ class RecipeProblem:
         n = self.X.shape[1]
         idx = (rows[:, None] * n + torch.arange(n, device=rows.device)).reshape(-1)
         return Sigma[idx][:, idx]
+
+    def banded_noise(self, jacobian: Tensor | None) -> BandedNoise:
+        r"""The noise of all rows as a :class:`~phs_torch.noise.BandedNoise` (the variational model's): the banded
+        errors-in-variables covariance with the vector field's ``jacobian (N, n, n)`` (``"derivatives"``:
+        :math:`C_{dd}` alone; ``"diagonal"``: the derivative variances). A dense joint error model is cut to
+        the band of :data:`~phs_torch.derivatives.DEFAULT_BAND` lags."""
+        position = trajectory_positions(self.estimate.trajectory.to(self.X.device))
+        if self.noise == "diagonal":
+            return BandedNoise(torch.diag_embed(self.var)[:, None], position)
+        joint = self.joint_std
+        if isinstance(joint, TimeGPJoint):
+            joint = BandedJoint.from_dense(joint, DEFAULT_BAND)
+        return BandedNoise(errors_in_variables_band(joint, position, jacobian if self.noise == "errors_in_variables" else None),
+                           position)
 
     def prefit_weights(self) -> Tensor:
         """Weights ``(N, n)`` of the pre-fit: the inverse derivative variances (ones when all are zero)."""
@@ -154,6 +178,28 @@ def recipe_model(problem: RecipeProblem, structure: PHSStructure, jacobian: Tens
         level = Sigma.diagonal().mean()  # (a float64 tensor: a Python float would pass through float32)
         model.likelihood.noise = 1e-2 * (level if level > 0 else torch.ones_like(level))
     return model
+
+
+def variational_recipe_model(problem: RecipeProblem, structure: PHSStructure, jacobian: Tensor | None,
+                             start: dict[str, Tensor], *, num_inducing: int = 256, seed: int = 0,
+                             hamiltonian_kernel: RadialKind = "se") -> tuple[VariationalPHSModel, BandedNoise]:
+    """Step 4 for the variational model: ``num_inducing`` inducing values of H at k-means centres of the
+    standardised states (``seed``; held fixed), the kernel's hyperparameters and the learned i.i.d. noise from
+    ``start`` (the :func:`coarse_fit` state), the noise the banded covariance of
+    :meth:`RecipeProblem.banded_noise` with ``jacobian`` plus that learned part; its units transform the
+    problem's standardisation. Fit it by :func:`~phs_torch.training.fit_collapsed` with the returned noise."""
+    X = problem.X
+    model = VariationalPHSModel(select_inducing_points(X, num_inducing, seed=seed),
+                                StandardisedStructure(structure, problem.standardisation),
+                                base_kernel=hamiltonian_base_kernel(hamiltonian_kernel, X.shape[1], X),
+                                learn_inducing_locations=False).to(X)
+    for name in ("covar_module", "likelihood"):  # (per submodule: gpytorch's strategy refuses a partial state)
+        part = getattr(model, name)
+        own = part.state_dict()
+        prefix = name + "."
+        part.load_state_dict({k[len(prefix):]: v for k, v in start.items() if k.startswith(prefix)
+                              and k[len(prefix):] in own and own[k[len(prefix):]].shape == v.shape}, strict=False)
+    return model, problem.banded_noise(jacobian)
 
 
 def coarse_fit(problem: RecipeProblem, structure: PHSStructure, jacobian: Tensor | None, *, coarse_points: int = 150,

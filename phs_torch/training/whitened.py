@@ -102,7 +102,7 @@ def whitened_statistics(model: VariationalPHSModel, x: Tensor, y: Tensor, known:
 
 
 class BandedRows(NamedTuple):
-    """Whitened rows ``a..b`` of the banded noise: ``A (M, B, n)`` (:math:`\tilde a_t`), ``y (B, n)``
+    r"""Whitened rows of the banded noise: ``A (M, B, n)`` (:math:`\tilde a_t`), ``y (B, n)``
     (:math:`\tilde y_t`), ``prior (B,)`` (the trace of the whitened prior covariance of each point) and
     ``logdet (B,)`` (:math:`\log|D_t|`)."""
 
@@ -128,10 +128,12 @@ def banded_rows(model: VariationalPHSModel, L: Tensor, x: Tensor, y: Tensor, ban
     A = A.view(A.shape[0], -1, n)  # (M, U, n)
     At = sum(torch.einsum("mbj,bij->mbi", A[:, local[:, d]], W[:, d]) for d in range(w + 1))
     yt = sum(torch.einsum("bij,bj->bi", W[:, d], y[src[:, d]]) for d in range(w + 1))
-    # the trace of sum_{d,e} W_d K(x_{t-d}, x_{t-e}) W_e^T: the pairs d <= e in one batched kernel call
+    # the trace of sum_{d,e} W_d K(x_{t-d}, x_{t-e}) W_e^T: K(x_{t-d}, x_{t-e}) = G_{e-d}[t-d] for d <= e, with
+    # G_g[r] = K(x_r, x_{r-g}) at the rows read, in one batched kernel call
     d_idx, e_idx = torch.triu_indices(w + 1, w + 1, device=x.device)
-    K = kernel.paired_blocks(x[src[:, d_idx]].reshape(-1, n), x[src[:, e_idx]].reshape(-1, n))
-    K = K.view(rows.shape[0], -1, n, n)  # (B, P, n, n)
+    G = kernel.paired_blocks(x[need].repeat(w + 1, 1), x[(need[None, :] - lag[:, None]).clamp_min(0).reshape(-1)])
+    G = G.view(w + 1, need.shape[0], n, n)
+    K = G[e_idx - d_idx, local[:, d_idx]]  # (B, P, n, n)
     eye = torch.eye(n, dtype=K.dtype, device=K.device)  # K_ff with the strategy's jitter, as predictions add it
     K = K + model.variational_strategy.jitter_val * (d_idx == e_idx).to(K.dtype)[:, None, None] * eye
     terms = (W[:, d_idx] @ K * W[:, e_idx]).sum((-1, -2))  # tr(W_d K_de W_e^T) per pair

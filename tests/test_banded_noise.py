@@ -1,0 +1,159 @@
+"""The error model at scale: the banded joint posterior (windows vs the dense posterior), the banded
+errors-in-variables covariance (vs the dense one), its block innovations filter (exact for a full band: W^T W =
+Sigma^{-1}, the log-determinant), the collapsed bound with it (vs the dense correlated-noise Titsias bound), and
+the one recipe's variational model (learned vs true entries, against the exact model's)."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import pytest
+import torch
+
+from phs_torch.derivatives import (
+    BandedJoint,
+    TimeGPJoint,
+    banded_joint_posterior,
+    estimate_derivatives_matern,
+    joint_posterior,
+)
+from phs_torch.likelihoods import learned_noise_covar
+from phs_torch.models import VariationalPHSModel, select_inducing_points
+from phs_torch.noise import (
+    BandedNoise,
+    block_innovations,
+    errors_in_variables_band,
+    errors_in_variables_covariance,
+    trajectory_positions,
+)
+from phs_torch.structure import PHSStructure
+from phs_torch.systems.suite import get_suite_case
+from phs_torch.training import collapsed_bound, identify
+
+D64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def two_trajectories():
+    gen = torch.Generator().manual_seed(0)
+    ts = [torch.linspace(0, 6, 30, dtype=D64), torch.linspace(0, 4, 20, dtype=D64)]
+    xs = [torch.stack([torch.sin(t), torch.cos(1.3 * t)], -1) + 0.05 * torch.randn(t.numel(), 2, generator=gen, dtype=D64)
+          for t in ts]
+    estimate, joint = estimate_derivatives_matern(ts, xs)
+    jacobian = 0.5 * torch.randn(estimate.t.shape[0], 2, 2, generator=gen, dtype=D64)
+    return estimate, joint, jacobian
+
+
+def test_full_band_equals_dense_covariance(two_trajectories):
+    estimate, joint, jacobian = two_trajectories
+    position = trajectory_positions(estimate.trajectory)
+    noise = BandedNoise(errors_in_variables_band(BandedJoint.from_dense(joint, 29), position, jacobian), position)
+    dense = errors_in_variables_covariance(joint, jacobian)
+    assert torch.allclose(noise.dense(), dense, rtol=0, atol=1e-12 * float(dense.abs().max()))
+    rows = torch.tensor([0, 3, 4, 29, 31, 45])  # a subset, across the two trajectories
+    n = 2
+    idx = (rows[:, None] * n + torch.arange(n)).reshape(-1)
+    assert torch.allclose(noise.dense(rows), dense[idx][:, idx], rtol=0, atol=1e-12 * float(dense.abs().max()))
+
+
+def test_block_innovations_exact_for_a_full_band(two_trajectories):
+    estimate, joint, jacobian = two_trajectories
+    position = trajectory_positions(estimate.trajectory)
+    band = errors_in_variables_band(BandedJoint.from_dense(joint, 29), position, jacobian)
+    white, N, n = 1e-3, band.shape[0], 2
+    W, logdet = block_innovations(band, position, 1.0, white)
+    filt = torch.zeros(N * n, N * n, dtype=D64)
+    for t in range(N):
+        for d in range(int(position[t]) + 1):
+            filt[t * n:(t + 1) * n, (t - d) * n:(t - d + 1) * n] = W[t, d]
+    Sigma = errors_in_variables_covariance(joint, jacobian) + white * torch.eye(N * n, dtype=D64)
+    precision = torch.linalg.inv(Sigma)
+    assert float((filt.T @ filt - precision).abs().max() / precision.abs().max()) < 1e-9
+    assert math.isclose(float(logdet.sum()), float(torch.logdet(Sigma)), rel_tol=1e-10)
+    # a subset of rows gives the same rows of the filter
+    rows = torch.tensor([5, 6, 40])
+    W_rows, logdet_rows = block_innovations(band, position, 1.0, white, rows)
+    assert torch.allclose(W_rows, W[rows]) and torch.allclose(logdet_rows, logdet[rows])
+
+
+def test_collapsed_bound_with_banded_noise_matches_dense_titsias(two_trajectories):
+    """log N(y | 0, Q + Sigma) - tr(Sigma^{-1} (K - Q)) / 2, per output, by dense linear algebra."""
+    estimate, joint, jacobian = two_trajectories
+    position = trajectory_positions(estimate.trajectory)
+    noise = BandedNoise(errors_in_variables_band(BandedJoint.from_dense(joint, 29), position, jacobian), position)
+    model = VariationalPHSModel(select_inducing_points(estimate.x_smooth, 12), PHSStructure(2, J=[[0, 1], [-1, 0]],
+                                                                                               R=[[0, 0], [0, 0.1]]))
+    model.likelihood.noise = 1e-2
+    x, y = estimate.x_smooth, estimate.dx
+    bound = collapsed_bound(model, x, y, banded_noise=noise)
+    N, n = x.shape
+    with torch.no_grad():
+        jitter = model.variational_strategy.jitter_val
+        Z = model.variational_strategy.inducing_points
+        k = model.covar_module
+        Kuu = k.hamiltonian_covariance(Z, Z) + jitter * torch.eye(Z.shape[0], dtype=D64)
+        Kuf = k.hamiltonian_cross_covariance(Z, x)
+        Kff = k.forward(x, x) + jitter * torch.eye(N * n, dtype=D64)
+        Q = Kuf.T @ torch.linalg.solve(Kuu, Kuf)
+        white = learned_noise_covar(model.likelihood).noise.reshape(-1)[0]
+        Sigma = errors_in_variables_covariance(joint, jacobian) + white * torch.eye(N * n, dtype=D64)
+        C, v = Q + Sigma, y.reshape(-1)
+        log_marginal = -0.5 * (v @ torch.linalg.solve(C, v) + torch.logdet(C) + N * n * math.log(2 * math.pi))
+        reference = (log_marginal - 0.5 * torch.trace(torch.linalg.solve(Sigma, Kff - Q))) / (N * n)
+    assert math.isclose(float(bound), float(reference), rel_tol=1e-9)
+    bound.backward()  # differentiable in the hyperparameters and the learned noise
+    assert model.likelihood.noise_covar.raw_noise.grad is not None
+
+
+def test_windowed_joint_posterior_approaches_the_dense_one():
+    """Windows overlapping by 2w of several lengthscales: the band equals the dense posterior's lags closely."""
+    gen = torch.Generator().manual_seed(1)
+    s = torch.linspace(0, 30, 900, dtype=D64)
+    y = torch.stack([torch.sin(2 * s), torch.cos(0.7 * s)]) + 0.05 * torch.randn(2, 900, generator=gen, dtype=D64)
+    ell, sf2 = torch.tensor([0.3, 0.8], dtype=D64), torch.tensor([1.0, 1.0], dtype=D64)
+    s2, c = torch.full((2,), 0.0025, dtype=D64), torch.zeros(2, dtype=D64)
+    width = 24  # 0.8 s of 1/30 s steps per lag: the half-overlap spans 1 lengthscale of the slow component, 2.4 of the fast
+    dense = joint_posterior("matern52", s, y, ell, sf2, s2, c)
+    band = BandedJoint.from_dense(TimeGPJoint([dense["Cxx"]], [dense["Cdx"]], [dense["Cdd"]]), width)
+    x, dx, (xx, dxb, xd, dd) = banded_joint_posterior("matern52", s, y, ell, sf2, s2, c, width=width, window=200)
+    assert float((x - dense["x"]).abs().max()) < 1e-3
+    assert float((dx - dense["dx"]).abs().max() / dense["dx"].abs().max()) < 1e-2
+    for got, ref in zip((xx, dxb, xd, dd), (band.xx[0], band.dx[0], band.xd[0], band.dd[0])):
+        assert float((got - ref).abs().max() / ref.abs().max()) < 2e-2
+
+
+def _pendulum(seed: int, points: int = 120):
+    """The suite's damped pendulum (b = 0.12), the first ``points`` samples of its two noisy trajectories."""
+    case = get_suite_case("pendulum")
+    data = case.training_data(seed)
+    return [d.t[:points] for d in data], [d.x[:points] for d in data], case
+
+
+def test_identify_variational_learns_the_damping_like_the_exact_model():
+    t, x, case = _pendulum(0)
+    d = case.true_entries["b"]
+    found = {}
+    for kind in ("exact", "variational"):
+        structure = case.make_structure()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ident = identify(t, x, structure, model=kind, num_inducing=48, band=8)
+        found[kind] = float(case.entries(structure)["b"])
+        assert type(ident.model).__name__ == ("ExactPHSModel" if kind == "exact" else "VariationalPHSModel")
+    assert abs(found["variational"] - d) / d < 0.05
+    assert abs(found["variational"] - found["exact"]) / found["exact"] < 0.05
+    # the variational identification predicts in the data's units and has no Laplace J/R
+    with pytest.raises(ValueError, match="exact model"):
+        ident.structure_posterior()
+
+
+def test_identify_variational_refuses_what_it_cannot_do():
+    t, x, case = _pendulum(1, 40)
+    structure = case.make_structure()
+    with pytest.raises(ValueError, match="Matern"):
+        identify(t, x, structure, model="variational", time_kernel="se")
+    with pytest.raises(ValueError, match="basis_degree"):
+        identify(t, x, structure, model="variational", basis_degree=2)
+    with pytest.raises(ValueError, match="`model`"):
+        identify(t, x, structure, model="sparse")
