@@ -60,7 +60,7 @@ import time
 import traceback
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
@@ -235,6 +235,7 @@ RECIPES: dict[str, Callable[[Case, list, int], Fitted]] = {
     "identify": recipe_identify,
     # the levers of identify, one switched off at a time (the lever study of docs/generalisation.md)
     "identify-se": lambda c, tr, s: recipe_identify(c, tr, s, {"time_kernel": "se"}),
+    "identify-variational": lambda c, tr, s: recipe_identify(c, tr, s, {"model": "variational"}),
     "identify-cdd": lambda c, tr, s: recipe_identify(c, tr, s, {"noise": "derivatives"}),
     "identify-diag": lambda c, tr, s: recipe_identify(c, tr, s, {"noise": "diagonal"}),
     "identify-given": lambda c, tr, s: recipe_identify(c, tr, s, {"start": "given"}),
@@ -668,6 +669,8 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=64, help="sample paths per band (0: no bands)")
     parser.add_argument("--plain", action="store_true", help="also fit the plain exact GP-PHS reference")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--longer", type=float, default=1.0,
+                        help="every training trajectory this many times longer (same step; the large-data suite: 20)")
     parser.add_argument("--quantiles", choices=["weibull", "linear"], default="weibull",
                         help="band edges from the samples: the library's p (S + 1) positions (Hyndman & Fan type 6, "
                              "default) or torch.quantile's (type 7, the runs before the library used type 6)")
@@ -706,6 +709,8 @@ def main() -> None:
         args.systems = list(HELDOUT_CASES)
     for name in args.systems:
         case = get_suite_case(name)
+        if args.longer != 1.0:
+            case = replace(case, training=[replace(spec, t_end=spec.t_end * args.longer) for spec in case.training])
         cache = case_cache(case)
         results[name] = {}
         for seed in args.seeds:

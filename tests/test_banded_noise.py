@@ -143,9 +143,9 @@ def test_identify_variational_learns_the_damping_like_the_exact_model():
         assert type(ident.model).__name__ == ("ExactPHSModel" if kind == "exact" else "VariationalPHSModel")
     assert abs(found["variational"] - d) / d < 0.05
     assert abs(found["variational"] - found["exact"]) / found["exact"] < 0.05
-    # the variational identification predicts in the data's units and has no Laplace J/R
-    with pytest.raises(ValueError, match="exact model"):
-        ident.structure_posterior()
+    # its J/R Laplace approximation is that of the collapsed bound: a standard error like the exact model's
+    value, se = next(iter(ident.entry_standard_errors().values()))
+    assert se > 0 and abs(value - d) < 4 * se
 
 
 def test_identify_variational_refuses_what_it_cannot_do():

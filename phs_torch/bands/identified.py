@@ -36,13 +36,13 @@ DEFAULT_WARN_DISTANCE = 1.0
 
 def band_structure_posterior(model: Any, choice: str | None = "auto",
                              compute: Callable[[], StructurePosterior] | None = None) -> StructurePosterior | None:
-    """The J/R posterior of a band: ``"auto"`` the Laplace approximation for an exact model with a constant
-    structure (``compute()``, default :func:`~phs_torch.training.laplace_structure` of the model), falling back to
+    """The J/R posterior of a band: ``"auto"`` the Laplace approximation for an exact model (or any with
+    ``compute``) with a constant structure (``compute()``, default :func:`~phs_torch.training.laplace_structure` of the model), falling back to
     the point estimate where its Hessian is not positive definite; None the point estimate; ``"laplace"`` insists
     (its errors are raised)."""
     auto = choice == "auto"
-    if auto:
-        choice = "laplace" if isinstance(model, ExactPHSModel) and model.structure.is_constant else None
+    if auto:  # (a variational model's Laplace approximation needs its fit's bound: ``compute``)
+        choice = "laplace" if (isinstance(model, ExactPHSModel) or compute is not None) and model.structure.is_constant else None
     if choice is None:
         return None
     if choice != "laplace":

@@ -3,6 +3,7 @@ predictions in the data's units."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,7 +23,8 @@ __all__ = ["Identification"]
 class Identification:
     """A fitted system: the exact or variational ``model`` (standardised inside, its ``transform`` the ``standardisation``: it
     predicts in the data's units), the user's ``structure`` (learned entries read as usual), the derivative ``estimate``, ``warnings``, ``seconds`` and
-    ``info`` (stage timings, evaluations, final loss). Predictions are in the data's units."""
+    ``info`` (stage timings, evaluations, final loss). Predictions are in the data's units. ``objective``: for a
+    variational model, the total negative bound it was fitted by (its J/R Laplace approximation's; not saved)."""
 
     model: ExactPHSModel | VariationalPHSModel
     structure: PHSStructure
@@ -31,19 +33,20 @@ class Identification:
     warnings: list[str] = field(default_factory=list)
     seconds: float = 0.0
     info: dict[str, Any] = field(default_factory=dict)
+    objective: Callable[[], Tensor] | None = field(default=None, repr=False, compare=False)
     _posterior: StructurePosterior | None = field(default=None, init=False, repr=False)
 
     def structure_posterior(self) -> StructurePosterior:
         """The Laplace approximation of the learned J/R entries (:func:`~phs_torch.training.laplace_structure`,
         constant structures), computed once for the fitted model and kept (the bands and the standard errors
-        share it). Raises ValueError for a state-dependent structure, a Hessian that is not positive definite or
-        a variational model (whose J/R are point estimates: the Laplace approximation is the exact marginal
-        likelihood's)."""
-        if not isinstance(self.model, ExactPHSModel):
-            raise ValueError("the J/R posterior (Laplace approximation) needs the exact model's marginal likelihood; "
-                             "a variational identification keeps point J/R entries")
+        share it; a variational model's is that of its collapsed bound, :attr:`objective`). Raises ValueError for
+        a state-dependent structure, a Hessian that is not positive definite, or a variational model without its
+        objective (e.g. loaded from a file)."""
+        if not isinstance(self.model, ExactPHSModel) and self.objective is None:
+            raise ValueError("the J/R posterior (Laplace approximation) of a variational model needs the bound it was "
+                             "fitted by, which this identification does not hold")
         if self._posterior is None:
-            self._posterior = laplace_structure(self.model)
+            self._posterior = laplace_structure(self.model, self.objective)
         return self._posterior
 
     def to(self, device: torch.device | str) -> Identification:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Callable
 from typing import Any, Literal
 
 import torch
@@ -28,17 +29,19 @@ from ..derivatives import TIME_KERNELS, TimeKernel, estimate_with_error_model
 from ..kernels import RadialKind
 from torch.utils.data import TensorDataset
 
-from ..models import PolynomialBasis
+from ..models import PolynomialBasis, VariationalPHSModel
+from ..noise import BandedNoise
 from ..structure import PHSStructure
 from ..validation import check_int, check_positive
 from .basis import BasisPrior, condition_on_basis
 from .bounds import warn_at_bounds
-from .collapsed import fit_collapsed
+from .collapsed import collapsed_bound, fit_collapsed
 from .exact import fit_exact
 from .identification import Identification
 from .recipe import (
     NOISE_MODELS,
     NoiseModel,
+    RecipeProblem,
     attach_basis_prior,
     coarse_fit,
     entry_disagreements,
@@ -162,6 +165,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             rows = TensorDataset(problem.X, problem.DX, U_rows, torch.zeros_like(problem.X))
             fit = fit_collapsed(fitted, rows, max_iter=max_iter, tolerance=tolerance, banded_noise=banded)
             warn_at_bounds(fitted.structure)
+            objective = _total_bound(fitted, problem, banded)
         else:
             fitted = recipe_model(problem, structure, jacobian, **options)
             objective = attach_basis_prior(fitted, prior)
@@ -177,7 +181,17 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
     for message in dict.fromkeys(messages):
         warnings.warn(message, UserWarning, stacklevel=2)
     return Identification(fitted, structure, problem.standardisation, estimate, list(dict.fromkeys(messages)),
-                          time.perf_counter() - began, info)
+                          time.perf_counter() - began, info, objective=objective if variational else None)
+
+
+def _total_bound(model: VariationalPHSModel, problem: RecipeProblem, noise: BandedNoise) -> Callable[[], Tensor]:
+    """The variational model's total negative collapsed bound on the problem's rows (its Laplace objective)."""
+    X, DX = problem.X, problem.DX
+
+    def objective() -> Tensor:
+        return -collapsed_bound(model, X, model.regression_targets(X, DX, problem.U), banded_noise=noise) * X.numel()
+
+    return objective
 
 
 def _stacked_inputs(t: Any, u: Any, m: int) -> Tensor | None:

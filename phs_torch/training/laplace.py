@@ -8,12 +8,13 @@ per path from it (``structure_posterior="laplace"``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
-from ..models import ExactPHSModel
+from ..models import ExactPHSModel, VariationalPHSModel
 from ..rng import randn
 from ..structure import PHSStructure, named_entries
 from .bounds import at_bound_mask
@@ -74,11 +75,14 @@ class StructurePosterior:
         return torch.stack(Js), torch.stack(Rs)
 
 
-def laplace_structure(model: ExactPHSModel) -> StructurePosterior:
+def laplace_structure(model: ExactPHSModel | VariationalPHSModel,
+                      objective: Callable[[], Tensor] | None = None) -> StructurePosterior:
     r"""Laplace approximation of the learnable J/R entries at the fitted marginal-likelihood optimum.
 
     The Hessian of :math:`-\log p(y \mid X, \theta)` (total, not per observation) with respect to the
-    raw J/R parameters is taken by autograd (double backward through the Cholesky factorisation).
+    raw J/R parameters is taken by autograd (double backward through the Cholesky factorisation). For a
+    variational model ``objective`` gives the total negative evidence bound it was fitted by (e.g. the collapsed
+    bound times the number of outputs); the exact model's is its marginal likelihood.
 
     Raises:
         ValueError: the structure has no learnable entries, is state-dependent, or the Hessian is not
@@ -87,7 +91,9 @@ def laplace_structure(model: ExactPHSModel) -> StructurePosterior:
     structure = model.structure
     if not structure.is_constant:
         raise ValueError("`laplace_structure` supports constant J/R structures only")
-    named, covariance = _raw_covariance(model)
+    if objective is None and not isinstance(model, ExactPHSModel):
+        raise ValueError("`objective`: a variational model's Laplace approximation needs the bound it was fitted by")
+    named, covariance = _raw_covariance(model, objective)
     params = [p for _, p in named]
     mean = torch.cat([p.detach().reshape(-1) for p in params])
     return StructurePosterior(
@@ -98,14 +104,15 @@ def laplace_structure(model: ExactPHSModel) -> StructurePosterior:
     )
 
 
-def marginal_hessian(model: ExactPHSModel, params: list[torch.nn.Parameter]) -> Tensor:
-    """The Hessian ``(k, k)`` of the total negative log marginal likelihood of ``model`` in ``params``
-    (autograd: double backward through gpytorch's exact MLL), symmetrised."""
+def marginal_hessian(model: ExactPHSModel | VariationalPHSModel, params: list[torch.nn.Parameter],
+                     objective: Callable[[], Tensor] | None = None) -> Tensor:
+    """The Hessian ``(k, k)`` of the total negative log marginal likelihood of ``model`` (or of ``objective()``)
+    in ``params`` (autograd: double backward through gpytorch's exact MLL, or the objective), symmetrised."""
     was_training = model.training
     model.train()
     try:
         with torch.enable_grad():
-            loss = exact_mll_loss(model, fused=False) * model.train_targets.numel()
+            loss = objective() if objective is not None else exact_mll_loss(model, fused=False) * model.train_targets.numel()
             grads = torch.autograd.grad(loss, params, create_graph=True)
             g = torch.cat([gr.reshape(-1) for gr in grads])
             rows = [torch.cat([h.reshape(-1) for h in torch.autograd.grad(g[i], params, retain_graph=True)])
@@ -116,14 +123,15 @@ def marginal_hessian(model: ExactPHSModel, params: list[torch.nn.Parameter]) -> 
     return 0.5 * (hess + hess.T)
 
 
-def _structure_hessian(model: ExactPHSModel) -> tuple[list[tuple[str, torch.nn.Parameter]], Tensor, Tensor]:
+def _structure_hessian(model: ExactPHSModel | VariationalPHSModel, objective: Callable[[], Tensor] | None = None
+                       ) -> tuple[list[tuple[str, torch.nn.Parameter]], Tensor, Tensor]:
     """``(named raw parameters, Hessian (k, k) of the total negative log marginal likelihood, indices of the
     elements not at a bound)`` of the learnable structure entries."""
     structure = model.structure
     named = [(name, p) for name, p in structure.named_parameters() if p.requires_grad and p.numel()]
     if not named:
         raise ValueError("the structure has no learnable J/R entries: nothing to put a Laplace approximation on")
-    hess = marginal_hessian(model, [p for _, p in named])
+    hess = marginal_hessian(model, [p for _, p in named], objective)
     # an entry at the bound of its constraint (a damping at 0: raw value -> -inf) has a flat likelihood and no
     # Gaussian approximation: it is held at its value (zero variance) and the others are approximated
     free = ~at_bound_mask(structure, [name for name, _ in named])
@@ -132,10 +140,11 @@ def _structure_hessian(model: ExactPHSModel) -> tuple[list[tuple[str, torch.nn.P
     return named, hess, free.nonzero()[:, 0]
 
 
-def _raw_covariance(model: ExactPHSModel) -> tuple[list[tuple[str, torch.nn.Parameter]], Tensor]:
+def _raw_covariance(model: ExactPHSModel | VariationalPHSModel, objective: Callable[[], Tensor] | None = None
+                    ) -> tuple[list[tuple[str, torch.nn.Parameter]], Tensor]:
     """``(named raw parameters, their Laplace covariance (k, k))``: the inverse Hessian over the entries not
     at a bound, zero rows and columns for those at a bound."""
-    named, hess, idx = _structure_hessian(model)
+    named, hess, idx = _structure_hessian(model, objective)
     sub = hess[idx[:, None], idx[None, :]]
     eig = torch.linalg.eigvalsh(sub)
     if bool((eig <= 0).any()):
@@ -149,8 +158,10 @@ def _raw_covariance(model: ExactPHSModel) -> tuple[list[tuple[str, torch.nn.Para
     return named, covariance
 
 
-def entry_standard_errors(model: ExactPHSModel, posterior: StructurePosterior | None = None) -> dict[str, tuple[float, float]]:
-    r"""``{entry: (value, standard error)}`` of every learnable J/R/G entry of a fitted exact model.
+def entry_standard_errors(model: ExactPHSModel | VariationalPHSModel,
+                          posterior: StructurePosterior | None = None) -> dict[str, tuple[float, float]]:
+    r"""``{entry: (value, standard error)}`` of every learnable J/R/G entry of a fitted exact model (or of any
+    model with its ``posterior``).
 
     The Laplace approximation of the marginal likelihood over the raw (unconstrained) parameters,
     :math:`\Sigma = H^{-1}`, is carried to the entries v by the delta method,
