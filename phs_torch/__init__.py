@@ -7,6 +7,7 @@ out in the data's units.
 """
 
 from .bands import TrajectoryBands, sample_identified, sample_rollout
+from .composition import Composite, KnownPart, LearnedPart, energy_balance, feedback, junction
 from .data import PHSData, as_dataset, prepare_data
 from .derivatives import (
     DerivativeEstimate,
@@ -51,6 +52,7 @@ from .training import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "Composite",
     "ConstantMatrix",
     "DerivativeEstimate",
     "DiagonalDissipation",
@@ -61,7 +63,9 @@ __all__ = [
     "Identification",
     "InputMatrix",
     "KineticEnergy",
+    "KnownPart",
     "KnownNoiseGaussianLikelihood",
+    "LearnedPart",
     "PHSData",
     "PHSKernel",
     "PHSStructure",
@@ -76,13 +80,16 @@ __all__ = [
     "as_dataset",
     "build_structure",
     "collapsed_bound",
+    "energy_balance",
     "estimate_derivatives",
     "estimate_derivatives_windowed",
     "exact_mll_loss",
+    "feedback",
     "fit_collapsed",
     "fit_exact",
     "fit_variational",
     "identify",
+    "junction",
     "laplace_structure",
     "linear_start",
     "load_identification",

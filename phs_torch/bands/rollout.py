@@ -24,7 +24,7 @@ import torch
 from torch import Tensor
 
 from ..dynamics import InputSignal, RecordedInput, model_time_options, model_time_signal, rollout
-from ..sampling import GradientMethod, HamiltonianSamples, SampleVectorField
+from ..sampling import GradientMethod, SampledPHS, SampleVectorField
 from ..validation import as_tensor, check_finite, check_times
 
 __all__ = ["DEFAULT_LEVELS", "TrajectoryBands", "quantiles", "sample_rollout"]
@@ -139,7 +139,7 @@ class TrajectoryBands:
 
 
 def sample_rollout(
-    samples: HamiltonianSamples,
+    samples: SampledPHS,
     x0: Any,
     t: Any,
     u: InputSignal = None,
@@ -179,10 +179,11 @@ def sample_rollout(
     Returns:
         :class:`TrajectoryBands` with trajectories ``(T, S, B, n)``.
     """
-    if not isinstance(samples, HamiltonianSamples):
-        raise TypeError(f"`samples` must be HamiltonianSamples; got {type(samples).__name__}")
+    if not isinstance(samples, SampledPHS):
+        raise TypeError(f"`samples` must be HamiltonianSamples (or another SampledPHS, e.g. a composite's); got "
+                        f"{type(samples).__name__}")
     levels = _check_levels(levels)
-    ref = samples.frequencies
+    ref = samples.reference
     n, S = samples.n, samples.num_samples
     x0 = check_finite(as_tensor(x0, "x0", dtype=ref.dtype, device=ref.device), "x0")
     if x0.dim() == 1:

@@ -4,7 +4,7 @@ update paths, drawn from the exact or the sparse model, as differentiable functi
 from .draw import DEFAULT_NUM_FEATURES, draw_paths, sample_hamiltonians
 from .fourier import FourierPrior
 from .mean import BasisWeightPath, MeanPath
-from .paths import GradientMethod, HamiltonianSamples, SampleVectorField
+from .paths import GradientMethod, HamiltonianSamples, SampledPHS, SampleVectorField
 from .updates import DerivativeDataUpdate, InducingValueUpdate, UpdatePath
 
 __all__ = [
@@ -17,6 +17,7 @@ __all__ = [
     "InducingValueUpdate",
     "MeanPath",
     "SampleVectorField",
+    "SampledPHS",
     "UpdatePath",
     "draw_paths",
     "sample_hamiltonians",

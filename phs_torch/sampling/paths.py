@@ -27,7 +27,7 @@ from .fourier import FourierPrior
 from .mean import BasisWeightPath, MeanPath
 from .updates import UpdatePath
 
-__all__ = ["GradientMethod", "HamiltonianSamples", "SampleVectorField"]
+__all__ = ["GradientMethod", "HamiltonianSamples", "SampleVectorField", "SampledPHS"]
 
 GradientMethod = Literal["closed_form", "autograd"]
 
@@ -57,7 +57,94 @@ def _chunked(fn: Callable[[Tensor], Tensor], x: Tensor, rows: int, dim: int) -> 
     return out
 
 
-class HamiltonianSamples(nn.Module):
+class SampledPHS(nn.Module):
+    r"""S sampled port-Hamiltonian systems on a shared state space, each
+    :math:`\dot x = (J_s(x) - R_s(x)) \nabla H_s(x) + G_s(x) u`, :math:`y_s = G_s(x)^\top \nabla H_s(x)`: the
+    interface that rollouts and bands (:func:`~phs_torch.bands.sample_rollout`) integrate.
+
+    A subclass provides ``n``, ``m``, ``num_samples``, ``reference`` (a tensor fixing dtype and device),
+    ``evaluate``, ``gradient``, ``matrices`` and ``input_matrix`` at per-sample states ``x (S, ..., n)``; the
+    interconnection, drift, input term, outputs, power balance and vector field follow from them.
+    :class:`HamiltonianSamples` (posterior samples of a GP-PHS) is one; the composite of several
+    (:mod:`phs_torch.composition`) is another. ``transform`` is None when the values are in the data's units.
+    """
+
+    transform: Standardisation | None  # (set by every subclass: a class-level default would hide a registered module)
+
+    @property
+    def n(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def m(self) -> int:
+        """Input dimension (0 without input)."""
+        raise NotImplementedError
+
+    @property
+    def num_samples(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def reference(self) -> Tensor:
+        """A tensor fixing dtype and device."""
+        raise NotImplementedError
+
+    def evaluate(self, x: Tensor) -> Tensor:
+        """:math:`H_s` at per-sample states ``x (S, ..., n)``: ``(S, ...)``."""
+        raise NotImplementedError
+
+    def gradient(self, x: Tensor, method: GradientMethod = "closed_form") -> Tensor:
+        r""":math:`\nabla H_s` at per-sample states ``x (S, ..., n)``: ``(S, ..., n)``."""
+        raise NotImplementedError
+
+    def matrices(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``(J_s, R_s)`` at per-sample states ``x (S, ..., n)``, broadcastable to ``(S, ..., n, n)``."""
+        raise NotImplementedError
+
+    def input_matrix(self, x: Tensor) -> Tensor:
+        """:math:`G_s(x)` at per-sample states ``x (S, ..., n)``: ``(S, ..., n, m)`` (m = 0 without input)."""
+        raise NotImplementedError
+
+    def input_term(self, x: Tensor, u: Tensor | None) -> Tensor:
+        """G(x) u at per-sample states ``x (S, ..., n)`` with ``u`` broadcastable to ``(S, ..., m)`` (zeros for u None)."""
+        if u is None:
+            return torch.zeros_like(x)
+        u = torch.as_tensor(u, dtype=x.dtype, device=x.device)
+        if u.shape[-1:] != (self.m,):
+            raise ValueError(f"input `u` must have {self.m} entries in its last axis (m); got shape {tuple(u.shape)}")
+        return (self.input_matrix(x) @ u.unsqueeze(-1)).squeeze(-1)
+
+    def outputs(self, x: Tensor, method: GradientMethod = "closed_form") -> Tensor:
+        r"""The port outputs :math:`y_s = G_s(x)^\top \nabla H_s(x)` at per-sample states ``x (S, ..., n)``: ``(S, ..., m)``."""
+        grad = self.gradient(x, method)
+        return (self.input_matrix(x).transpose(-1, -2) @ grad.unsqueeze(-1)).squeeze(-1)
+
+    def interconnection(self, x: Tensor) -> Tensor:
+        """A_s = J_s - R_s at per-sample states ``x (S, ..., n)``: broadcastable to ``(S, ..., n, n)``."""
+        J, R = self.matrices(x)
+        return J - R
+
+    def drift(self, x: Tensor, method: GradientMethod = "closed_form") -> Tensor:
+        r""":math:`A_s(x) \nabla H_s(x)` for per-sample states ``x (S, ..., n)``: ``(S, ..., n)``."""
+        grad = self.gradient(x, method)
+        return (self.interconnection(x) @ grad.unsqueeze(-1)).squeeze(-1)
+
+    def power_balance(self, x: Tensor, u: Tensor | None = None, method: GradientMethod = "closed_form") -> Tensor:
+        r"""The right-hand side :math:`-\nabla H_s^\top R_s \nabla H_s + y^\top u` at ``x (S, ..., n)``
+        with inputs ``u`` broadcastable to ``(S, ..., m)`` (None: no input): ``(S, ...)``."""
+        grad = self.gradient(x, method)
+        _, R = self.matrices(x)
+        out = -(grad.unsqueeze(-2) @ R @ grad.unsqueeze(-1)).squeeze(-1).squeeze(-1)
+        if u is not None and self.m:
+            out = out + (grad * self.input_term(x, u)).sum(-1)
+        return out
+
+    def vector_field(self, u: InputSignal = None, method: GradientMethod = "closed_form") -> "SampleVectorField":
+        """The S sampled vector fields in torchdiffeq's ``forward(t, x)`` form (see :class:`SampleVectorField`)."""
+        return SampleVectorField(self, u, method)
+
+
+class HamiltonianSamples(SampledPHS):
     r"""S posterior sample paths :math:`H_s` of the Hamiltonian; build them with
     :func:`~phs_torch.sampling.sample_hamiltonians`. Everything is in buffers: ``.to()`` moves them.
 
@@ -204,7 +291,15 @@ class HamiltonianSamples(nn.Module):
         return out if tf is None else tf.data_gradient(out)
 
     # ------------------------------------------------------------------ structure per sample
-    def _matrices(self, x: Tensor) -> tuple[Tensor, Tensor]:
+    @property
+    def m(self) -> int:
+        return self.structure.m
+
+    @property
+    def reference(self) -> Tensor:
+        return self.prior_path.frequencies
+
+    def matrices(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """J and R for per-sample states ``x (S, ..., n)``, broadcastable to ``(S, ..., n, n)``."""
         tf = self.transform
         if self.skew is not None:
@@ -215,6 +310,15 @@ class HamiltonianSamples(nn.Module):
             J, R = self.structure.skew(z), self.structure.dissipation(z)
         return (J, R) if tf is None else (tf.data_matrix(J), tf.data_matrix(R))
 
+    def input_matrix(self, x: Tensor) -> Tensor:
+        """G(x) at per-sample states ``x (S, ..., n)``: ``(S, ..., n, m)`` (in the data's units)."""
+        if self.structure.G is None:
+            return x.new_zeros(*x.shape, 0)
+        tf = self.transform
+        if tf is None:
+            return self.structure.input_matrix(x)
+        return self.structure.input_matrix(tf.states(x)) / tf.derivative_scale().to(x).unsqueeze(-1)
+
     def input_term(self, x: Tensor, u: Tensor | None) -> Tensor:
         """G(x) u at per-sample states ``x (S, ..., n)`` (zeros for u None)."""
         tf = self.transform
@@ -222,47 +326,23 @@ class HamiltonianSamples(nn.Module):
             return self.structure.input_term(x, u)
         return tf.data_derivatives(self.structure.input_term(tf.states(x), u))
 
-    def interconnection(self, x: Tensor) -> Tensor:
-        """A_s = J_s - R_s at per-sample states ``x (S, ..., n)``: broadcastable to ``(S, ..., n, n)``."""
-        J, R = self._matrices(x)
-        return J - R
-
-    def drift(self, x: Tensor, method: GradientMethod = "closed_form") -> Tensor:
-        r""":math:`A_s(x) \nabla H_s(x)` for per-sample states ``x (S, ..., n)``: ``(S, ..., n)``."""
-        grad = self.gradient(x, method)
-        return (self.interconnection(x) @ grad.unsqueeze(-1)).squeeze(-1)
-
-    def power_balance(self, x: Tensor, u: Tensor | None = None, method: GradientMethod = "closed_form") -> Tensor:
-        r"""The right-hand side :math:`-\nabla H_s^\top R_s \nabla H_s + y^\top u` at ``x (S, ..., n)``
-        with inputs ``u`` broadcastable to ``(S, ..., m)`` (None: no input): ``(S, ...)``."""
-        grad = self.gradient(x, method)
-        _, R = self._matrices(x)
-        out = -(grad.unsqueeze(-2) @ R @ grad.unsqueeze(-1)).squeeze(-1).squeeze(-1)
-        if u is not None and self.structure.G is not None:
-            out = out + (grad * self.input_term(x, u)).sum(-1)
-        return out
-
-    def vector_field(self, u: InputSignal = None, method: GradientMethod = "closed_form") -> "SampleVectorField":
-        """The S sampled vector fields in torchdiffeq's ``forward(t, x)`` form (see :class:`SampleVectorField`)."""
-        return SampleVectorField(self, u, method)
-
 
 class SampleVectorField(nn.Module):
     r"""``forward(t, x)``: :math:`A_s(x) \nabla H_s(x) + G(x) u(t)` for ``x (S, B, n)`` (any ``(S, ..., n)``).
 
     Args:
-        samples: the :class:`HamiltonianSamples`.
+        samples: the :class:`HamiltonianSamples` (any :class:`SampledPHS`).
         u: input signal ``u(t)`` (a callable of the scalar time tensor, or a constant), None for none.
         method: ``"closed_form"`` (default) or ``"autograd"`` gradients of :math:`H_s`.
     """
 
-    def __init__(self, samples: HamiltonianSamples, u: InputSignal = None, method: GradientMethod = "closed_form") -> None:
+    def __init__(self, samples: SampledPHS, u: InputSignal = None, method: GradientMethod = "closed_form") -> None:
         super().__init__()
         if method not in ("closed_form", "autograd"):
             raise ValueError(f"`method` must be 'closed_form' or 'autograd'; got {method!r}")
         self.samples = samples
         self.method: GradientMethod = method
-        self.u = as_input_signal(u, samples.structure.m)
+        self.u = as_input_signal(u, samples.m)
 
     @property
     def input_signal(self) -> Callable[[Tensor], Tensor] | None:

@@ -1,0 +1,205 @@
+"""Power-preserving interconnection of port-Hamiltonian parts.
+
+The composite of known systems against the hand-written coupled system (feedback and junctions), the skew J and
+PSD R of composites of sampled parts, the energy balance of sampled composite trajectories, learned parts in the
+data's units against their model's predictions, and the errors for bad ports.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from phs_torch import (
+    Composite,
+    ExactPHSModel,
+    KnownPart,
+    LearnedPart,
+    PHSStructure,
+    Standardisation,
+    energy_balance,
+    feedback,
+    junction,
+    sample_rollout,
+)
+from phs_torch.systems import KnownPHS
+
+DT = torch.float64
+L_IND, J_ROT, K_MOT, R_A, B_ROT = 0.2, 0.05, 0.3, 1.0, 0.02  # DC motor
+K_S, K3_S, J_LOAD, D_LOAD = 2.0, 5.0, 0.1, 0.05  # load: hardening torsion spring + inertia
+
+
+def motor_part(name: str = "motor") -> KnownPart:
+    """x = (phi, p): H = phi^2/2L + p^2/2J, gyrator K, R = diag(R_a, b), ports voltage (phi) and shaft (torque on p)."""
+    structure = PHSStructure(2, J=[[0.0, -K_MOT], [K_MOT, 0.0]], R=torch.diag(torch.tensor([R_A, B_ROT], dtype=DT)),
+                             G=torch.eye(2, dtype=DT))
+    return KnownPart(name, lambda x: 0.5 * x[..., 0] ** 2 / L_IND + 0.5 * x[..., 1] ** 2 / J_ROT, structure,
+                     ports=["voltage", "shaft"])
+
+
+def load_hamiltonian(x: torch.Tensor) -> torch.Tensor:
+    return 0.5 * K_S * x[..., 0] ** 2 + 0.25 * K3_S * x[..., 0] ** 4 + 0.5 * x[..., 1] ** 2 / J_LOAD
+
+
+def load_structure() -> PHSStructure:
+    """x = (q, p_L): q the shaft twist driven by the velocity port (y = spring torque), p_L the load momentum."""
+    return PHSStructure(2, J=[[0.0, -1.0], [1.0, 0.0]], R=torch.diag(torch.tensor([0.0, D_LOAD], dtype=DT)),
+                        G=[[1.0], [0.0]])
+
+
+def coupled_by_hand(x: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """The motor driving the load through the shaft, written out: (phi, p, q, p_L) and the voltage v."""
+    phi, p, q, pL = x.unbind(-1)
+    i, w, tau, wL = phi / L_IND, p / J_ROT, K_S * q + K3_S * q**3, pL / J_LOAD
+    return torch.stack([-K_MOT * w - R_A * i + v, K_MOT * i - B_ROT * w - tau, w - wL, tau - D_LOAD * wL], -1)
+
+
+def random_states(shape: tuple[int, ...], seed: int = 0) -> torch.Tensor:
+    return torch.randn(shape, generator=torch.Generator().manual_seed(seed), dtype=DT)
+
+
+def test_feedback_of_known_parts_is_the_hand_written_system():
+    plant = Composite([motor_part(), KnownPart("load", load_hamiltonian, load_structure(), ports=["drive"])],
+                      [feedback("motor.shaft", "load.drive")])
+    assert plant.ports == {"motor.voltage": 1} and plant.n == 4
+    samples = plant.sample(3)
+    x = random_states((3, 7, 4))
+    v = random_states((3, 7, 1), 1)
+    f = samples.drift(x) + samples.input_term(x, v)
+    assert torch.allclose(f, coupled_by_hand(x, v[..., 0]), rtol=0, atol=1e-12)
+    field = samples.vector_field(lambda t: torch.sin(t).reshape(1))
+    t = torch.tensor(0.7, dtype=DT)
+    assert torch.allclose(field(t, x), coupled_by_hand(x, torch.sin(t).expand(3, 7)), rtol=0, atol=1e-12)
+    H = motor_part().system.hamiltonian(x[..., :2]) + load_hamiltonian(x[..., 2:])
+    assert torch.allclose(samples.evaluate(x), H, rtol=0, atol=1e-12)
+    # the composite's output is the motor current, conjugate to the voltage
+    assert torch.allclose(samples.outputs(x)[..., 0], x[..., 0] / L_IND, rtol=0, atol=1e-12)
+
+
+def test_junctions_are_the_hand_written_series_and_parallel_connections():
+    # two motors in parallel on one voltage source: both see v, the source delivers the sum of their currents
+    parallel = Composite([motor_part("a"), motor_part("b")], [junction("a.voltage", "b.voltage", name="v")])
+    assert list(parallel.ports) == ["a.shaft", "b.shaft", "v"]
+    samples = parallel.sample(1)
+    x = random_states((1, 5, 4))
+    u = torch.cat([torch.zeros(1, 5, 2, dtype=DT), random_states((1, 5, 1), 2)], -1)
+    f = samples.drift(x) + samples.input_term(x, u)
+    one = motor_part().system
+    by_hand = torch.cat([one.derivative(x[..., :2], torch.cat([u[..., 2:], u[..., :1]], -1)),
+                         one.derivative(x[..., 2:], torch.cat([u[..., 2:], u[..., 1:2]], -1))], -1)
+    assert torch.allclose(f, by_hand, rtol=0, atol=1e-12)
+    assert torch.allclose(samples.outputs(x)[..., 2], (x[..., 0] + x[..., 2]) / L_IND, rtol=0, atol=1e-12)
+    # a driven junction: the load's spring torque drives both shafts (u = tau), the twist rate is minus the sum
+    # of the (signed) shaft speeds
+    driven = Composite([motor_part("a"), motor_part("b"), KnownPart("load", load_hamiltonian, load_structure(),
+                                                                    ports=["drive"])],
+                       [junction("a.shaft", "b.shaft", driver="load.drive", signs=[1, -1])])
+    s = driven.sample(1)
+    x = random_states((1, 4, 6), 3)
+    f = s.drift(x)
+    tau = K_S * x[..., 4] + K3_S * x[..., 4] ** 3
+    wa, wb = x[..., 1] / J_ROT, x[..., 3] / J_ROT
+    zero = torch.zeros_like(tau)
+    assert torch.allclose(f[..., :2], one.derivative(x[..., :2], torch.stack([zero, tau], -1)), atol=1e-12, rtol=0)
+    assert torch.allclose(f[..., 2:4], one.derivative(x[..., 2:4], torch.stack([zero, -tau], -1)), atol=1e-12, rtol=0)
+    load = KnownPHS(load_hamiltonian, load_structure())
+    assert torch.allclose(f[..., 4:], load.derivative(x[..., 4:], (-(wa - wb)).unsqueeze(-1)), atol=1e-12, rtol=0)
+
+
+def learned_load(seed: int = 0, N: int = 40) -> ExactPHSModel:
+    """An exact GP-PHS of the load on exact derivatives at random states, in standardised units (a transform with
+    non-trivial scales), hyperparameters set (no fit)."""
+    gen = torch.Generator().manual_seed(seed)
+    x = torch.randn(N, 2, generator=gen, dtype=DT) * torch.tensor([0.3, 0.2], dtype=DT)
+    u = 0.5 * torch.randn(N, 1, generator=gen, dtype=DT)
+    system = KnownPHS(load_hamiltonian, load_structure())
+    dx = system.derivative(x, u)
+    tf = Standardisation(x.mean(0), x.std(0), 0.3, 0.05)
+    from phs_torch.structure.standardised import StandardisedStructure
+
+    structure = StandardisedStructure(load_structure(), tf)
+    model = ExactPHSModel(tf.states(x), tf.derivatives(dx), structure, u, noise=torch.full((N, 2), 1e-4, dtype=DT))
+    model.transform = tf
+    base = model.covar_module.base_kernel
+    base.outputscale = torch.tensor(2.0, dtype=DT)
+    base.base_kernel.lengthscale = torch.tensor([1.5, 1.5], dtype=DT)
+    return model.eval()
+
+
+def composite_with_learned_load() -> Composite:
+    return Composite([motor_part(), LearnedPart("load", learned_load(), ports=["drive"], structure_posterior=None)],
+                     [feedback("motor.shaft", "load.drive")])
+
+
+def test_learned_part_in_data_units_and_structure_of_the_composite():
+    plant = composite_with_learned_load()
+    samples = plant.sample(8, seed=0, num_features=256)
+    x = random_states((8, 6, 4), 4) * 0.3
+    J, R = samples.matrices(x)
+    assert J.shape == (8, 6, 4, 4) and R.shape == (8, 6, 4, 4)
+    assert float((J + J.transpose(-1, -2)).abs().max()) < 1e-12
+    assert float(torch.linalg.eigvalsh(0.5 * (R + R.transpose(-1, -2))).min()) > -1e-12
+    # the learned part's sample gradients, G and J in the data's units: its sample drift with the motor's shaft speed
+    # as the drive equals the model's own sample vector field
+    load_samples = samples.parts[1]
+    xl = x[..., 2:]
+    w = (x[..., 1] / J_ROT).unsqueeze(-1)
+    want = load_samples.vector_field(lambda t: w)(torch.tensor(0.0, dtype=DT), xl)
+    got = (samples.drift(x) + samples.input_term(x, torch.zeros(8, 6, 1, dtype=DT)))[..., 2:]
+    assert torch.allclose(got, want, rtol=1e-10, atol=1e-10)
+    # the mean over many samples of the learned gradient approaches the model's posterior mean
+    many = plant.sample(256, seed=1, num_features=512).parts[1]
+    xs = random_states((5, 2), 5) * 0.2
+    mean = many.gradient(xs.expand(256, 5, 2)).mean(0)
+    model = plant.parts[1].model
+    assert torch.allclose(mean, model.predict_gradient(xs), rtol=0.1, atol=0.1 * float(model.predict_gradient(xs).abs().max()))
+
+
+def test_energy_balance_along_sampled_composite_trajectories():
+    plant = composite_with_learned_load()
+    samples = plant.sample(6, seed=0, num_features=256)
+    x0 = torch.tensor([[0.0, 0.0, 0.1, 0.0], [0.1, -0.05, 0.0, 0.02]], dtype=DT)
+    t = torch.linspace(0, 2, 21, dtype=DT)
+    voltage = lambda t: (0.5 * torch.sin(3 * t)).reshape(1)  # noqa: E731
+    residual = energy_balance(samples, x0, t, voltage)
+    assert residual.shape == (21, 6, 2)
+    bands = sample_rollout(samples, x0, t, voltage, energy="evaluate")
+    scale = float(bands.energy.abs().max())
+    assert scale > 0 and float(residual.abs().max()) < 1e-6 * scale
+    # a wrong J (not skew) breaks the balance: the check can fail
+    samples.coupling.mul_(torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.5], [0.0, 1.0, 1.0]], dtype=DT))
+    assert float(energy_balance(samples, x0, t, voltage).abs().max()) > 1e-3 * scale
+
+
+def test_sampled_composite_bands_cover_a_known_composite():
+    # a composite of known parts only: every sample is the truth, the bands collapse onto the true trajectory
+    plant = Composite([motor_part(), KnownPart("load", load_hamiltonian, load_structure(), ports=["drive"])],
+                      [feedback("motor.shaft", "load.drive")])
+    t = torch.linspace(0, 1, 11, dtype=DT)
+    x0 = torch.tensor([0.0, 0.0, 0.05, 0.0], dtype=DT)
+    bands = sample_rollout(plant.sample(4), x0, t, lambda t: torch.ones(1, dtype=DT), rtol=1e-10, atol=1e-12)
+    from phs_torch.dynamics import rollout
+
+    truth = rollout(lambda t, x: coupled_by_hand(x, torch.ones((), dtype=DT)), x0, t, rtol=1e-10, atol=1e-12)
+    assert torch.allclose(bands.mean[:, 0], truth, atol=1e-8, rtol=0)
+
+
+def test_bad_ports_are_named():
+    motor = motor_part()
+    load = KnownPart("load", load_hamiltonian, load_structure(), ports=["drive"])
+    with pytest.raises(ValueError, match=r"unknown port 'motor\.torque'.*motor\.shaft"):
+        Composite([motor, load], [feedback("motor.torque", "load.drive")])
+    with pytest.raises(ValueError, match=r"part 'motor'.*3 input\(s\).*m = 2"):
+        KnownPart("motor", motor.system.hamiltonian, motor.system.structure, ports=["voltage", "shaft", "extra"])
+    wide = KnownPart("pair", lambda x: 0.5 * (x**2).sum(-1), PHSStructure(2, G=torch.eye(2, dtype=DT)), ports={"force": 2})
+    with pytest.raises(ValueError, match=r"different widths.*'motor\.shaft': 1.*'pair\.force': 2"):
+        Composite([motor, wide], [feedback("motor.shaft", "pair.force")])
+    with pytest.raises(ValueError, match=r"port 'load\.drive' is used by connections\[0\] and connections\[1\]"):
+        Composite([motor, load], [feedback("motor.shaft", "load.drive"), feedback("motor.voltage", "load.drive")])
+    with pytest.raises(ValueError, match="two parts are named 'motor'"):
+        Composite([motor, motor_part()])
+    with pytest.raises(ValueError, match=r"'part\.port'"):
+        feedback("shaft", "load.drive")
+    with pytest.raises(ValueError, match=r"`x0` must have shape \(B, 4\)"):
+        energy_balance(Composite([motor, load], [feedback("motor.shaft", "load.drive")]).sample(2), [0.0, 1.0],
+                       torch.linspace(0, 1, 3, dtype=DT))
