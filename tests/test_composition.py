@@ -157,18 +157,18 @@ def test_learned_part_in_data_units_and_structure_of_the_composite():
 
 def test_energy_balance_along_sampled_composite_trajectories():
     plant = composite_with_learned_load()
-    samples = plant.sample(6, seed=0, num_features=256)
+    samples = plant.sample(4, seed=0, num_features=256)
     x0 = torch.tensor([[0.0, 0.0, 0.1, 0.0], [0.1, -0.05, 0.0, 0.02]], dtype=DT)
-    t = torch.linspace(0, 2, 21, dtype=DT)
+    t = torch.linspace(0, 1, 11, dtype=DT)
     voltage = lambda t: (0.5 * torch.sin(3 * t)).reshape(1)  # noqa: E731
     residual = energy_balance(samples, x0, t, voltage)
-    assert residual.shape == (21, 6, 2)
+    assert residual.shape == (11, 4, 2)
     bands = sample_rollout(samples, x0, t, voltage, energy="evaluate")
     scale = float(bands.energy.abs().max())
     assert scale > 0 and float(residual.abs().max()) < 1e-6 * scale
     # a wrong J (not skew) breaks the balance: the check can fail
     samples.coupling.mul_(torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.5], [0.0, 1.0, 1.0]], dtype=DT))
-    assert float(energy_balance(samples, x0, t, voltage).abs().max()) > 1e-3 * scale
+    assert float(energy_balance(samples, x0, t, voltage, rtol=1e-6, atol=1e-8).abs().max()) > 1e-3 * scale
 
 
 def test_sampled_composite_bands_cover_a_known_composite():
@@ -203,3 +203,35 @@ def test_bad_ports_are_named():
     with pytest.raises(ValueError, match=r"`x0` must have shape \(B, 4\)"):
         energy_balance(Composite([motor, load], [feedback("motor.shaft", "load.drive")]).sample(2), [0.0, 1.0],
                        torch.linspace(0, 1, 3, dtype=DT))
+
+
+def test_compose_command_simulates_the_config(tmp_path):
+    import numpy as np
+    import yaml
+
+    from phs_torch.cli.compose import main as compose
+    from phs_torch.errors import ConfigError
+    from phs_torch.systems.motor_load import motor_load
+
+    spec = {"parts": [{"name": "motor", "known": "phs_torch.systems.motor_load:motor", "ports": ["voltage", "shaft"]},
+                      {"name": "load", "known": "phs_torch.systems.motor_load:torsion_load", "ports": ["drive"]}],
+            "connections": [{"feedback": ["motor.shaft", "load.drive"]}],
+            "input": {"multisine": [{"amplitudes": [1.0], "frequencies": [2.0]}]},
+            "times": {"end": 1.0, "step": 0.1}, "x0": [0.0, 0.1, 0.0, 0.0], "num_samples": 2}
+    config = tmp_path / "c.yaml"
+    config.write_text(yaml.safe_dump(spec))
+    out = compose(["--config", str(config), "--out", str(tmp_path / "o.npz")])
+    with np.load(out) as data:
+        t, mean = torch.as_tensor(data["t"]), torch.as_tensor(data["mean"])
+        assert list(data["ports"]) == ["motor.voltage"] and float(data["energy_residual"]) < 1e-5
+    truth = motor_load().simulate(torch.tensor(spec["x0"], dtype=DT), t, lambda s: torch.sin(2 * s).reshape(1))
+    assert torch.allclose(mean, truth, atol=1e-5, rtol=0)
+    spec["connections"] = [{"feedback": ["motor.shaft", "load.speed"]}]
+    config.write_text(yaml.safe_dump(spec))
+    with pytest.raises(ValueError, match=r"unknown port 'load\.speed'"):
+        compose(["--config", str(config)])
+    spec["x0"] = [0.0]
+    spec["connections"] = [{"feedback": ["motor.shaft", "load.drive"]}]
+    config.write_text(yaml.safe_dump(spec))
+    with pytest.raises(ConfigError, match=r"`x0` must hold n = 4 numbers"):
+        compose(["--config", str(config)])

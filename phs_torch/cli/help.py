@@ -21,6 +21,7 @@ COMMANDS: dict[str, str] = {
     "identify": "robust identification (phs_torch.training.identify) from a config -> identification .pt + summary",
     "rollout": "trajectories of a checkpoint (or identification) from initial states (constant input), with bands -> .npz + .png",
     "simulate": "a checkpoint driven by a recorded input signal (t, u from an .npz), with bands -> .npz + .png",
+    "compose": "a composite of learned and known PHS parts from a YAML config, driven, with bands -> .npz",
 }
 
 STRUCTURE_SPEC = """\

@@ -27,6 +27,7 @@ from typing import Any
 
 from ..errors import ConfigError
 from .configs import resolve_config_arguments, shipped_configs
+from .compose import main as compose_main
 from .fit import PHSCLI
 from .help import COMMANDS, lightning_help, main_help
 from .identify import main as identify_main
@@ -36,7 +37,7 @@ from .simulate import main as simulate_main
 __all__ = ["PHSCLI", "main", "run"]
 
 _LIGHTNING = ("fit", "validate", "test", "predict")
-_OWN = {"identify": identify_main, "rollout": rollout_main, "simulate": simulate_main}
+_OWN = {"identify": identify_main, "rollout": rollout_main, "simulate": simulate_main, "compose": compose_main}
 _VERSION = "0.1.0"
 
 #: Lightning warnings that say nothing to a phs-torch user: the empty validation loader of a run without

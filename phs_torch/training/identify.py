@@ -45,7 +45,8 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
              time_kernel: TimeKernel = "matern52", noise: NoiseModel = "errors_in_variables", start: Literal["prefit", "given"] = "prefit",
              iterate: bool = True, basis_degree: int | None = None, basis_variance: float = 1e4,
              learn_basis_variance: bool = False, noise_scale: Literal["fixed", "learned"] = "fixed",
-             hamiltonian_kernel: RadialKind = "se", dx: Any = None, dx_var: Any = None) -> Identification:
+             hamiltonian_kernel: RadialKind = "se", dx: Any = None, dx_var: Any = None,
+             hamiltonian_mean: Any = None) -> Identification:
     """Identify H and the learnable entries of ``structure`` from trajectories (see the module doc).
 
     Args:
@@ -62,6 +63,10 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             a scalar, or like ``x``), instead of the time-GP's (:func:`~phs_torch.derivatives.measured_derivatives`).
             The states then enter as measured, and the noise is the variances (diagonal) plus the learned i.i.d.
             part: ``time_kernel``, ``noise`` and ``iterate`` do not apply.
+
+        hamiltonian_mean: a known part of the energy, a torch function of the data's states ``(..., n) -> (...)``
+            (grey-box): the GP's prior mean, so that the GP learns the residual energy H - H_known and every
+            prediction and sample adds H_known back. None (default): a zero mean.
 
     The levers of the recipe (each measured on the generalisation suite, which chose the defaults; docs/generalisation.md):
         time_kernel: ``"matern52"`` (default), ``"matern72"`` (smoother: derivative variances less
@@ -106,6 +111,9 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
     if basis_degree is not None:
         basis_degree = check_int(basis_degree, "basis_degree")
     basis_variance = check_positive(basis_variance, "basis_variance")
+    if hamiltonian_mean is not None and (not callable(hamiltonian_mean) or basis_degree is not None):
+        raise ValueError("`hamiltonian_mean` must be a torch function of the states (..., n) -> (...), and it takes the "
+                         "place of the basis functions (`basis_degree` must be None with it)")
     U = _stacked_inputs(t, u, structure.m)  # checked before the (seconds-long) derivative estimation
     info: dict[str, Any] = {}
     with warnings.catch_warnings(record=True) as caught:
@@ -120,7 +128,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         prior = None
         if basis_degree is not None:
             prior = BasisPrior(PolynomialBasis(X.mean(0), X.std(0), basis_degree).to(X.device), basis_variance, learn_basis_variance)
-        options = dict(noise_scale=noise_scale, hamiltonian_kernel=hamiltonian_kernel)
+        options = dict(noise_scale=noise_scale, hamiltonian_kernel=hamiltonian_kernel, hamiltonian_mean=hamiltonian_mean)
         state, jacobian, evaluations = coarse_fit(problem, structure, prefit.jacobian, coarse_points=coarse_points,
                                                   max_iter=max_iter, tolerance=tolerance, prior=prior, iterate=iterate,
                                                   **options)

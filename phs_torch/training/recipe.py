@@ -139,17 +139,39 @@ def hamiltonian_base_kernel(kind: RadialKind, n: int, like: Tensor) -> Kernel | 
     return ScaleKernel(MaternKernel(nu=2.5, ard_num_dims=n)).to(dtype=like.dtype, device=like.device)
 
 
+class DataUnitsEnergy(torch.nn.Module):
+    r"""A known energy :math:`H_k(x)` of the data's states as a function of the standardised ones,
+    :math:`\tilde H_k(\tilde x) = H_k(\mu + D \tilde x) / c` (the map of :mod:`phs_torch.structure.standardised`):
+    a grey-box prior mean of H in the model's units. ``energy`` maps ``(..., n) -> (...)`` (a torch function)."""
+
+    def __init__(self, energy: Callable[[Tensor], Tensor], standardisation: Standardisation) -> None:
+        super().__init__()
+        if not callable(energy):
+            raise TypeError(f"`hamiltonian_mean` must be a torch function of the states (..., n) -> (...); got "
+                            f"{type(energy).__name__}")
+        self.energy = energy
+        self.standardisation = standardisation
+
+    def forward(self, xs: Tensor) -> Tensor:
+        st = self.standardisation
+        return self.energy(st.data_states(xs)) / st.c.to(xs)
+
+
 def recipe_model(problem: RecipeProblem, structure: PHSStructure, jacobian: Tensor | None, rows: Tensor | None = None, *,
-                 noise_scale: Literal["fixed", "learned"] = "fixed", hamiltonian_kernel: RadialKind = "se") -> ExactPHSModel:
+                 noise_scale: Literal["fixed", "learned"] = "fixed", hamiltonian_kernel: RadialKind = "se",
+                 hamiltonian_mean: Callable[[Tensor], Tensor] | None = None) -> ExactPHSModel:
     """Step 4: the exact model of the standardised problem on ``rows`` (None: all), its noise the covariance of
     :meth:`RecipeProblem.noise_covariance` with ``jacobian`` plus a learned i.i.d. part (starting at 1 % of the
-    covariance's mean diagonal), its units transform the problem's standardisation."""
+    covariance's mean diagonal), its units transform the problem's standardisation; ``hamiltonian_mean`` a known
+    energy of the data's states, the GP's prior mean (:class:`DataUnitsEnergy`: the GP learns the residual)."""
     Sigma = problem.noise_covariance(jacobian, rows)
     sel = slice(None) if rows is None else rows
     X, DX, U = problem.X[sel], problem.DX[sel], None if problem.U is None else problem.U[sel]
     model = ExactPHSModel(X, DX, StandardisedStructure(structure, problem.standardisation), U,
                           likelihood=DenseNoiseGaussianLikelihood(Sigma, learn_scale=noise_scale == "learned"),
-                          base_kernel=hamiltonian_base_kernel(hamiltonian_kernel, X.shape[1], X))
+                          base_kernel=hamiltonian_base_kernel(hamiltonian_kernel, X.shape[1], X),
+                          hamiltonian_mean=None if hamiltonian_mean is None
+                          else DataUnitsEnergy(hamiltonian_mean, problem.standardisation))
     with torch.no_grad():  # the start: 1 % of the mean noise variance (of 1, the standardised scale, when it is 0)
         level = Sigma.diagonal().mean()  # (a float64 tensor: a Python float would pass through float32)
         model.likelihood.noise = 1e-2 * (level if level > 0 else torch.ones_like(level))
@@ -159,14 +181,15 @@ def recipe_model(problem: RecipeProblem, structure: PHSStructure, jacobian: Tens
 def coarse_fit(problem: RecipeProblem, structure: PHSStructure, jacobian: Tensor | None, *, coarse_points: int = 150,
                max_iter: int = 200, tolerance: float = 1e-9, noise_scale: Literal["fixed", "learned"] = "fixed",
                hamiltonian_kernel: RadialKind = "se", prior: BasisPrior | None = None,
-               iterate: bool = True) -> tuple[dict[str, Tensor], Tensor | None, int]:
+               iterate: bool = True, hamiltonian_mean: Callable[[Tensor], Tensor] | None = None,
+               ) -> tuple[dict[str, Tensor], Tensor | None, int]:
     """Step 4's first fit: the model on at most ``coarse_points`` rows from the pre-fit's ``jacobian``, fitted by
     the exact marginal likelihood (``structure``'s entries are fitted in place; with a basis ``prior`` its
     marginal likelihood, :func:`~phs_torch.training.basis.basis_marginal_loss`). Returns its ``state_dict`` (to
     start the fit on all rows from), the Jacobian of its vector field at all states (with ``iterate`` and the
     errors-in-variables noise; else ``jacobian`` as given) and its loss evaluations."""
     first = recipe_model(problem, structure, jacobian, problem.thinned_rows(coarse_points), noise_scale=noise_scale,
-                         hamiltonian_kernel=hamiltonian_kernel)
+                         hamiltonian_kernel=hamiltonian_kernel, hamiltonian_mean=hamiltonian_mean)
     objective = attach_basis_prior(first, prior)
     evaluations = fit_exact(first, max_iter=max_iter, tolerance=tolerance, check_bounds=False, start="given",
                             objective=objective).evaluations

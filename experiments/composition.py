@@ -1,0 +1,185 @@
+"""Learn the parts, predict the whole: a DC motor and a torsional load learned separately from their own data,
+coupled by feedback (the motor's rotor torque port to the load's shaft-speed port) and driven by a voltage never
+seen together; against a model learned directly on coupled data and against the true coupled system.
+
+Each part is identified (:func:`phs_torch.identify`, structure known, H learned) from one noisy trajectory of
+its own experiment: the motor under a voltage and a dynamometer torque, the load under a prescribed shaft speed.
+The direct model is identified from one coupled trajectory of the same length under another voltage. The test:
+three initial states under a third voltage, 64 posterior samples each; the bands' coverage of the true coupled
+trajectories at 50/80/90/95 %, over all points and over the points inside the region the model's data cover
+(every part's true state within ``DEFAULT_WARN_DISTANCE`` training-state stds of its nearest training state).
+A grey-box variant of the load (known linear spring and inertia as the GP's prior mean, the GP learns the
+hardening residual) is composed as well.
+
+    python experiments/composition.py --json composition.json      # ~4 min on 1 thread
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+
+import torch
+
+from phs_torch import Composite, KnownPart, LearnedPart, TrajectoryBands, energy_balance, feedback, identify, sample_rollout
+from phs_torch.bands import DEFAULT_LEVELS, DEFAULT_WARN_DISTANCE, sample_identified
+from phs_torch.systems import simulate
+from phs_torch.systems.motor_load import MOTOR_LOAD_PARAMETERS, load_structure, motor, motor_load, motor_structure, torsion_load
+from phs_torch.systems.suite.base import multisine
+
+D64 = torch.float64
+DT, T_TRAIN, T_TEST, NOISE = 0.04, 20.0, 10.0, 0.01  # sampling step, lengths, noise (fraction of each state's std)
+NUM_SAMPLES = 64
+
+
+def stacked(*signals):
+    """Several one-channel signals as one ``t -> (m,)`` signal."""
+    return lambda t: torch.cat([s(t) for s in signals])
+
+
+def noisy(system, x0, t, u, seed):
+    """A trajectory of ``system`` with i.i.d. noise of NOISE times each component's std: (x, x_true, u)."""
+    traj = simulate(system, x0, t, u)
+    gen = torch.Generator().manual_seed(seed)
+    x = traj.x_true + NOISE * traj.x_true.std(0) * torch.randn(traj.x_true.shape, generator=gen, dtype=D64)
+    return x, traj.x_true, traj.u
+
+
+def quiet_identify(*args, **kwargs):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return identify(*args, **kwargs)
+
+
+def metrics(bands: TrajectoryBands, truth: torch.Tensor, inside: torch.Tensor) -> dict:
+    """RMSE of the band mean, coverage at every level over all points and over the (time, initial state) points
+    ``inside (T, B)`` the data's region."""
+    err = bands.mean - truth
+    lower, upper = bands.lower, bands.upper  # (L, T, B, n)
+    hit = (truth >= lower) & (truth <= upper)
+    cov = {str(level): float(hit[i].to(D64).mean()) for i, level in enumerate(bands.levels)}
+    cov_in = {str(level): float(hit[i][inside].to(D64).mean()) for i, level in enumerate(bands.levels)}
+    return {"traj_rmse": float(err.pow(2).mean().sqrt()),
+            "traj_nrmse": float((err.pow(2).mean((0, 1)).sqrt() / truth.std((0, 1))).mean()),
+            "cov": cov_in, "cov_all": cov, "fraction_inside": float(inside.to(D64).mean())}
+
+
+def timed_rollout(samples, x0, t, u, repeats: int = 3) -> tuple[TrajectoryBands, float]:
+    best = float("inf")
+    for _ in range(repeats):
+        began = time.perf_counter()
+        bands = sample_rollout(samples, x0, t, u, energy=None, rtol=1e-5, atol=1e-7)
+        best = min(best, time.perf_counter() - began)
+    return bands, best
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", help="write the figures to this JSON file")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.manual_seed(args.seed)
+    t_train = torch.arange(0, T_TRAIN + 1e-9, DT, dtype=D64)
+    t_test = torch.arange(0, T_TEST + 1e-9, DT, dtype=D64)
+    zero2, zero4 = torch.zeros(2, dtype=D64), torch.zeros(4, dtype=D64)
+
+    # the parts' own experiments
+    motor_u = stacked(multisine([2.0, 1.5, 1.0], [0.6, 2.1, 4.7], [0.0, 1.0, 2.0]),
+                      multisine([0.5, 0.3, 0.2], [0.9, 2.9, 5.3], [0.5, 0.0, 1.5]))
+    load_u = stacked(multisine([2.5, 1.8, 1.2], [0.8, 2.5, 4.9], [0.0, 2.0, 1.0]))
+    xm, _, um = noisy(motor(), zero2, t_train, motor_u, args.seed)
+    xl, _, ul = noisy(torsion_load(), zero2, t_train, load_u, args.seed + 1)
+    parts = {}
+    began = time.perf_counter()
+    ident_motor = quiet_identify(t_train, xm, motor_structure(), um)
+    parts["motor"] = {"n": 2, "ports": ["voltage", "shaft"], "points": len(t_train), "seconds": time.perf_counter() - began}
+    began = time.perf_counter()
+    ident_load = quiet_identify(t_train, xl, load_structure(), ul)
+    parts["load"] = {"n": 2, "ports": ["drive"], "points": len(t_train), "seconds": time.perf_counter() - began}
+    P = MOTOR_LOAD_PARAMETERS  # grey-box load: the linear spring and the inertia known, the hardening learned
+
+    def known_load_energy(x):
+        return 0.5 * P["k"] * x[..., 0] ** 2 + 0.5 * x[..., 1] ** 2 / P["JL"]
+
+    began = time.perf_counter()
+    ident_grey = quiet_identify(t_train, xl, load_structure(), ul, hamiltonian_mean=known_load_energy)
+    parts["load (grey-box)"] = {"n": 2, "ports": ["drive"], "points": len(t_train), "seconds": time.perf_counter() - began}
+
+    # the direct model: one coupled trajectory of the same length under another voltage
+    coupled_train_u = multisine([2.0, 1.5, 1.0], [0.5, 1.9, 4.3], [1.0, 0.0, 2.5])
+    xc, _, uc = noisy(motor_load(), zero4, t_train, coupled_train_u, args.seed + 2)
+    began = time.perf_counter()
+    ident_direct = quiet_identify(t_train, xc, motor_load().structure, uc)
+    direct_seconds = time.perf_counter() - began
+
+    # the test: three initial states under a third voltage
+    test_u = multisine([1.8, 1.2, 0.8], [0.7, 2.3, 3.9], [0.3, 1.2, 0.0])
+    x0 = torch.tensor([[0.0, 0.0, 0.0, 0.0], [0.2, 0.05, 0.1, -0.1], [-0.2, 0.1, -0.1, 0.1]], dtype=D64)
+    truth = motor_load().simulate(x0, t_test, test_u)  # (T, B, 4)
+
+    plant = Composite([LearnedPart("motor", ident_motor, ports=["voltage", "shaft"]),
+                       LearnedPart("load", ident_load, ports=["drive"])], [feedback("motor.shaft", "load.drive")])
+    grey = Composite([LearnedPart("motor", ident_motor, ports=["voltage", "shaft"]),
+                      LearnedPart("load", ident_grey, ports=["drive"])], [feedback("motor.shaft", "load.drive")])
+    true_plant = Composite([KnownPart("motor", system=motor(), ports=["voltage", "shaft"]),
+                            KnownPart("load", system=torsion_load(), ports=["drive"])], [feedback("motor.shaft", "load.drive")])
+
+    composed_samples = plant.sample(NUM_SAMPLES, seed=args.seed)
+    composed, t_composed = timed_rollout(composed_samples, x0, t_test, test_u)
+    grey_bands, _ = timed_rollout(grey.sample(NUM_SAMPLES, seed=args.seed), x0, t_test, test_u)
+    true_bands = sample_rollout(true_plant.sample(1), x0, t_test, test_u, energy=None, rtol=1e-10, atol=1e-12)
+    began = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        direct_traj = sample_identified(ident_direct, x0, t_test, test_u, num_samples=NUM_SAMPLES, seed=args.seed)
+    direct = TrajectoryBands.from_trajectories(t_test, direct_traj, None, DEFAULT_LEVELS)
+    # the cost of the direct model's rollout alone (its samples drawn once, as the composite's)
+    from phs_torch.bands import band_structure_posterior
+    from phs_torch.sampling import sample_hamiltonians
+
+    direct_samples = sample_hamiltonians(ident_direct.model, NUM_SAMPLES, seed=args.seed,
+                                         structure_posterior=band_structure_posterior(ident_direct.model, "auto",
+                                                                                      ident_direct.structure_posterior))
+    _, t_direct = timed_rollout(direct_samples, x0, t_test, test_u)
+
+    def inside_parts(models_slices) -> torch.Tensor:
+        ok = torch.ones(truth.shape[:2], dtype=torch.bool)
+        for model, sl in models_slices:
+            ok &= model.training_distance(truth[..., sl].reshape(-1, sl.stop - sl.start)).reshape(truth.shape[:2]) \
+                <= DEFAULT_WARN_DISTANCE
+        return ok
+
+    inside_composed = inside_parts([(ident_motor.model, slice(0, 2)), (ident_load.model, slice(2, 4))])
+    inside_direct = inside_parts([(ident_direct.model, slice(0, 4))])
+    balance = energy_balance(plant.sample(8, seed=args.seed), x0, t_test[:51], test_u)
+    energy_scale = float(sample_rollout(plant.sample(8, seed=args.seed), x0, t_test[:51], test_u,
+                                        energy="evaluate").energy.abs().max())
+    out = {
+        "composed": metrics(composed, truth, inside_composed),
+        "composed_grey_box": metrics(grey_bands, truth, inside_composed),
+        "direct": metrics(direct, truth, inside_direct) | {"seconds": direct_seconds, "points": len(t_train)},
+        "truth": {"traj_rmse": float((true_bands.mean - truth).pow(2).mean().sqrt())},
+        "parts": [{"name": name} | info for name, info in parts.items()],
+        "rollout_seconds": {"composed": t_composed, "direct": t_direct, "ratio": t_composed / t_direct,
+                            "num_samples": NUM_SAMPLES, "initial_states": x0.shape[0], "times": len(t_test)},
+        "energy_balance": {"max_abs_residual": float(balance.abs().max()), "energy_scale": energy_scale},
+    }
+    text = json.dumps(out, indent=2)
+    print(text)
+    rows = [("(a) parts learned separately, composed", out["composed"]),
+            ("(a') same, grey-box load", out["composed_grey_box"]), ("(b) learned on coupled data", out["direct"])]
+    print("\n| model | traj RMSE | nRMSE | " + " | ".join(f"cov {float(k):.0%}" for k in out["composed"]["cov"]) + " | inside |")
+    print("|---|---|---|" + "---|" * len(DEFAULT_LEVELS) + "---|")
+    for name, r in rows:
+        print(f"| {name} | {r['traj_rmse']:.4f} | {r['traj_nrmse']:.3f} | "
+              + " | ".join(f"{v:.3f}" for v in r["cov"].values()) + f" | {r['fraction_inside']:.2f} |")
+    print(f"| (c) the truth (true parts composed) | {out['truth']['traj_rmse']:.1e} | | | | | | |")
+    if args.json:
+        with open(args.json, "w") as fh:
+            fh.write(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
