@@ -21,6 +21,7 @@ trainer:
 model:
   class_path: phs_torch.lightning.VariationalPHSLightningModule
   init_args:
+    recipe: paper          # the minibatch ELBO (data-parallel with trainer/ddp_*); the one recipe's sparse model: magnet_sparse
     structure:
       n: 2
       J: [[0, 1], [-1, 0]]

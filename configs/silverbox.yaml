@@ -31,6 +31,7 @@ trainer:
 model:
   class_path: phs_torch.lightning.VariationalPHSLightningModule
   init_args:
+    recipe: paper          # positions only (order 2): the one recipe takes first-order data
     structure:
       n: 2
       J: [[0, 1], [-1, 0]]

@@ -32,6 +32,7 @@ from torch import Tensor
 from torch.utils.data import TensorDataset
 
 from .derivatives import (
+    BandedJoint,
     DerivativeEstimate,
     TimeGPJoint,
     TimeKernel,
@@ -76,7 +77,7 @@ class PHSData:
     estimate: DerivativeEstimate
     noise_scale: Tensor | None = None
     units: SecondOrderUnits | None = None
-    joint: TimeGPJoint | None = None
+    joint: TimeGPJoint | BandedJoint | None = None
 
     @property
     def num_points(self) -> int:
@@ -129,6 +130,8 @@ def prepare_data(
     order: int = 1,
     standardize: bool = False,
     error_model: TimeKernel | None = None,
+    error_window: int | None = None,
+    error_band: int | None = None,
 ) -> PHSData:
     """Turn one or several trajectories into GP-PHS training data.
 
@@ -152,6 +155,9 @@ def prepare_data(
         error_model: None, or the time kernel (``"matern52"``, ``"matern72"``, ``"se"``) of the one recipe's
             estimate with its joint error model (:func:`~phs_torch.derivatives.estimate_with_error_model`, kept
             in :attr:`PHSData.joint`; first order; ``estimator`` is then not used).
+        error_window: with ``error_model``, the banded error model of large data: time-GP windows of this many
+            points (a :class:`~phs_torch.derivatives.BandedJoint` in :attr:`PHSData.joint`, for the variational
+            model); None: the dense one. ``error_band``: its band (lags; None: the estimator's rule).
     """
     if states not in ("smoothed", "observed"):
         raise ValueError(f"`states` must be 'smoothed' or 'observed'; got {states!r}")
@@ -169,7 +175,8 @@ def prepare_data(
         raise ValueError("`error_model` needs order=1 (the joint error model is of first-order estimates)")
     joint = None
     if error_model is not None:
-        est, joint = estimate_with_error_model(t, x, time_kernel=error_model, dx=dx, dx_var=dx_var)
+        est, joint = estimate_with_error_model(t, x, time_kernel=error_model, dx=dx, dx_var=dx_var, window=error_window,
+                                               band=error_band)
     elif dx is None:
         # only estimators that can return the covariance (or the second order) need to accept the keyword
         options: dict[str, Any] = {"return_covariance": True} if return_covariance else {}

@@ -181,7 +181,7 @@ def test_exact_module_refuses_minibatches(tmp_path):
 
 
 def test_variational_module_trains_and_round_trips(tmp_path, datamodule):
-    module = VariationalPHSLightningModule(MAGNET, num_inducing=16, lr=0.05, natural_lr=0.5, variational_distribution="natural")
+    module = VariationalPHSLightningModule(MAGNET, recipe="paper", num_inducing=16, lr=0.05, natural_lr=0.5, variational_distribution="natural")
     dm = PHSDataModule(source="magnet", source_options=SOURCE, batch_size=27)
     t = trainer(tmp_path, max_epochs=4)
     with warnings.catch_warnings():
@@ -203,9 +203,9 @@ def test_variational_warm_start_sets_the_optimal_q_for_all_data(tmp_path):
     dm = PHSDataModule(source="magnet", source_options=SOURCE, batch_size=27)
     dm.setup("fit")
     data = dm.train_data
-    cold = VariationalPHSLightningModule(MAGNET, num_inducing=16, variational_distribution="natural",
+    cold = VariationalPHSLightningModule(MAGNET, recipe="paper", num_inducing=16, variational_distribution="natural",
                                          warm_start_points=None).attach(data)
-    warm = VariationalPHSLightningModule(MAGNET, num_inducing=16, variational_distribution="natural",
+    warm = VariationalPHSLightningModule(MAGNET, recipe="paper", num_inducing=16, variational_distribution="natural",
                                          warm_start_points=40).attach(data)
     x, noise = data.x, data.regression_noise
     y = data.dx - warm.model.structure.input_term(x, data.u)
@@ -225,7 +225,7 @@ def test_variational_warm_start_sets_the_optimal_q_for_all_data(tmp_path):
         t.fit(warm, datamodule=dm)
     assert torch.isfinite(t.callback_metrics["train/loss"])
     with pytest.raises(ConfigError, match="model.warm_start_points"):
-        VariationalPHSLightningModule(MAGNET, warm_start_points=0)
+        VariationalPHSLightningModule(MAGNET, recipe="paper", warm_start_points=0)
 
 
 def test_variational_warm_start_runs_once_and_never_on_a_restore(tmp_path, monkeypatch):
@@ -241,7 +241,7 @@ def test_variational_warm_start_runs_once_and_never_on_a_restore(tmp_path, monke
     monkeypatch.setattr(variational_module, "collapsed_warm_start", counted)
     dm = PHSDataModule(source="magnet", source_options=SOURCE, batch_size=27)
     options = dict(num_inducing=16, variational_distribution="natural", warm_start_points=40)
-    module = VariationalPHSLightningModule(MAGNET, **options)
+    module = VariationalPHSLightningModule(MAGNET, recipe="paper", **options)
     t = trainer(tmp_path, max_epochs=1)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -249,9 +249,9 @@ def test_variational_warm_start_runs_once_and_never_on_a_restore(tmp_path, monke
         assert calls == [40]  # before the first epoch, in the Trainer's setup
         ckpt = tmp_path / "warm.ckpt"
         t.save_checkpoint(ckpt)
-        resumed = VariationalPHSLightningModule(MAGNET, **options)
+        resumed = VariationalPHSLightningModule(MAGNET, recipe="paper", **options)
         trainer(tmp_path, max_epochs=2).fit(resumed, datamodule=dm, ckpt_path=ckpt)
-        trainer(tmp_path).validate(VariationalPHSLightningModule(MAGNET, **options), datamodule=dm, ckpt_path=ckpt)
+        trainer(tmp_path).validate(VariationalPHSLightningModule(MAGNET, recipe="paper", **options), datamodule=dm, ckpt_path=ckpt)
     assert calls == [40]  # resuming and validating a checkpoint do not fit again
     assert torch.isfinite(resumed.model.structure.dissipation()[1, 1].detach())
 
@@ -312,3 +312,43 @@ def test_bands_of_the_one_recipe_draw_jr_and_flag_extrapolation(trained):
         integrate(module, torch.tensor([8.0, 0.0], dtype=torch.float64), t, None,
                   sample_options=sample_options("auto", 256), **common)
     assert float(module.model.relative_energy(torch.tensor([8.0, 0.0], dtype=torch.float64))) > 1.5
+
+
+def test_the_one_recipe_variational_in_lightning_is_identify(tmp_path):
+    """The variational model by the one recipe: the Lightning module (collapsed bound with the banded error model)
+    and identify(model="variational") reach the same parameters (1e-8 relative), and its checkpoint round-trips."""
+    dm = PHSDataModule(source="magnet", source_options=SOURCE)
+    dm.setup("fit")
+    module = VariationalPHSLightningModule(MAGNET, num_inducing=24, band=8)
+    assert module.hparams.fit_mode == "collapsed" and module.recipe == "robust"
+    t = trainer(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t.fit(module, datamodule=dm)
+    tr = dm.trajectories
+    structure = build_structure(MAGNET)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ident = identify(torch.as_tensor(tr.t[0]), torch.as_tensor(tr.x[0]), structure, torch.as_tensor(tr.u[0]),
+                         model="variational", num_inducing=24, band=8)
+    ours = dict(module.model.named_parameters())
+    theirs = dict(ident.model.named_parameters())
+    assert ours.keys() == theirs.keys() and ours
+    for name, p in theirs.items():
+        torch.testing.assert_close(ours[name], p, rtol=1e-8, atol=1e-12, msg=name)
+    r = float(module.structure.dissipation()[1, 1])
+    assert r == pytest.approx(float(structure.dissipation()[1, 1]), rel=1e-8) and 0.05 < r < 0.2  # (true 0.1)
+    x = torch.tensor([[-2.0, 1.0], [0.5, 0.3], [2.0, -1.0]], dtype=torch.float64)
+    torch.testing.assert_close(module.predict_hamiltonian(x), ident.hamiltonian(x), rtol=1e-8, atol=1e-10)
+    ckpt = tmp_path / "sparse.ckpt"
+    t.save_checkpoint(ckpt)
+    loaded = load_phs_checkpoint(ckpt)
+    assert loaded.recipe == "robust" and torch.equal(loaded.model.transform.mu, module.model.transform.mu)
+    assert torch.equal(loaded.predict_hamiltonian(x), module.predict_hamiltonian(x))
+
+
+def test_the_one_recipe_variational_refuses_what_it_does_not_do():
+    with pytest.raises(ConfigError, match="fit_mode"):
+        VariationalPHSLightningModule(MAGNET, fit_mode="elbo")
+    with pytest.raises(ConfigError, match="regression_noise"):
+        VariationalPHSLightningModule(MAGNET, fit_mode="collapsed", regression_noise={"ar_rows": [1]})

@@ -43,7 +43,7 @@ class KillAt(pl.Callback):
 def _fit(folder, kill: int | None = None, ckpt_path=None) -> tuple[VariationalPHSLightningModule, pl.Trainer]:
     pl.seed_everything(0, verbose=False)  # as the CLI does at every start
     dm = PHSDataModule(source="magnet", source_options={"num_points": 81, "t_end": 16.0}, batch_size=20)
-    module = VariationalPHSLightningModule(MAGNET, num_inducing=12, lr=0.05, natural_lr=0.5, warm_start_points=40)
+    module = VariationalPHSLightningModule(MAGNET, recipe="paper", num_inducing=12, lr=0.05, natural_lr=0.5, warm_start_points=40)
     callbacks = [ModelCheckpoint(dirpath=folder, filename="last", enable_version_counter=False), RandomStateCheckpoint()]
     if kill is not None:
         callbacks.append(KillAt(kill))

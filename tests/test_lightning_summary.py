@@ -106,7 +106,7 @@ def test_budget_warning_and_variational_without_standard_errors(tmp_path):
     summary, _ = _fit(module, tmp_path)
     assert summary.summary.fit["converged"] is False
     assert any("stopped at its iteration/evaluation budget" in w for w in summary.summary.warnings)
-    sparse = VariationalPHSLightningModule(SPEC, num_inducing=10, warm_start_points=60)
+    sparse = VariationalPHSLightningModule(SPEC, recipe="paper", num_inducing=10, warm_start_points=60)
     summary, _ = _fit(sparse, tmp_path, batch_size=40)
     entries = summary.summary.entries
     assert [e.name for e in entries] == ["R[2,2]", "G[2,1]"] and all(e.std_error is None for e in entries)

@@ -94,6 +94,12 @@ class PHSLightningModule(pl.LightningModule):
         (:attr:`~phs_torch.data.PHSData.joint`): the one recipe's modules say yes."""
         return False
 
+    @property
+    def error_model_options(self) -> dict[str, int | None]:
+        """With :attr:`needs_error_model`, the ``window`` (time-GP windows, points) and ``band`` (lags) of a banded
+        error model (the variational model's, :class:`~phs_torch.derivatives.BandedJoint`); empty: the dense one."""
+        return {}
+
     # ------------------------------------------------------------------ building
     def new_structure(self) -> PHSStructure:
         """A fresh float64 :class:`PHSStructure` from the spec."""
@@ -125,7 +131,8 @@ class PHSLightningModule(pl.LightningModule):
             return
         datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
         training_data = getattr(datamodule, "training_data", None)
-        data = None if training_data is None else training_data(error_model=self.needs_error_model)
+        options = self.error_model_options  # (only when banded: a data module of one's own need not know them)
+        data = None if training_data is None else training_data(error_model=self.needs_error_model, **options)
         if data is None:
             raise RuntimeError(
                 f"{type(self).__name__} builds its model from a PHSDataModule's `train_data`; pass "

@@ -144,7 +144,7 @@ class PHSDataModule(pl.LightningDataModule):
             raise ConfigError(f"data.derivatives: 'measured' but {self.trajectories.source} has no `dx`")
         self.train_ids, self.val_ids = self._split(val_fraction, val_trajectories, split_seed)
         self._train_data: PHSData | None = None
-        self._prepared: dict[bool, PHSData] = {}  # the training data without / with the error model
+        self._prepared: dict[tuple[bool, int | None, int | None], PHSData] = {}  # per (error model, window, band)
         self.val_data: PHSData | None = None
         self.setup_seconds: float | None = None  # time of the derivative estimation
 
@@ -218,7 +218,8 @@ class PHSDataModule(pl.LightningDataModule):
         return self.trajectories.m
 
     # ------------------------------------------------------------------ derivative estimation
-    def _prepare(self, ids: list[int], train: bool = True, error_model: bool = False) -> PHSData:
+    def _prepare(self, ids: list[int], train: bool = True, error_model: bool = False,
+                 window: int | None = None, band: int | None = None) -> PHSData:
         tr = self.trajectories
         sub = tr.select([tr.ids.index(i) for i in ids])
         as_t = lambda values: None if values is None else [torch.as_tensor(v, dtype=torch.float64) for v in values]  # noqa: E731
@@ -239,6 +240,8 @@ class PHSDataModule(pl.LightningDataModule):
                 estimator=estimator,
                 order=hp.order,
                 error_model=hp.time_kernel if error_model else None,
+                error_window=window if error_model else None,
+                error_band=band if error_model else None,
             )
         except (ValueError, TypeError) as err:
             raise ConfigError(f"{tr.source}: {err}") from err
@@ -247,17 +250,20 @@ class PHSDataModule(pl.LightningDataModule):
         # validation data in the training data's units
         return standardized(data, None if train or self._train_data is None else self._train_data.units)
 
-    def training_data(self, error_model: bool = False) -> PHSData:
+    def training_data(self, error_model: bool = False, window: int | None = None, band: int | None = None) -> PHSData:
         """The training data, estimated once: with ``error_model`` the derivatives' joint error model
-        (:attr:`~phs_torch.data.PHSData.joint`; first-order data) as the one recipe needs it."""
-        data = self._prepared.get(error_model)
+        (:attr:`~phs_torch.data.PHSData.joint`; first-order data) as the one recipe needs it, banded (lags up to
+        ``band``, time-GP windows of ``window`` points: the variational model's) or dense (``window`` None)."""
+        key = (error_model, window if error_model else None, band if error_model else None)
+        data = self._prepared.get(key)
         if data is None:
             if error_model and self.hparams.order != 1:
                 raise ConfigError("data.order: the one recipe (model.recipe: robust) needs first-order data (order: 1); "
                                   "use model.recipe: paper for position-only data")
             start = time.perf_counter()
             with torch.inference_mode(False), torch.enable_grad():  # (a loader asked under Lightning's inference mode)
-                data = self._prepared[error_model] = self._prepare(self.train_ids, error_model=error_model)
+                data = self._prepared[key] = self._prepare(self.train_ids, error_model=error_model, window=key[1],
+                                                           band=key[2])
             self.setup_seconds = (self.setup_seconds or 0.0) + time.perf_counter() - start
         self._train_data = data  # what the loaders serve: the data the model asked for last
         return data

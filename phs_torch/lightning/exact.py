@@ -27,7 +27,6 @@ predicted.
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Mapping
 from typing import Any, Literal
 
@@ -40,19 +39,16 @@ from ..errors import ConfigError
 from ..models import ExactPHSModel
 from ..training import (
     NOISE_MODELS,
-    boundary_messages,
     coarse_fit,
-    entry_disagreements,
     entry_values,
     exact_mll_loss,
     lbfgs,
     marginal_closure,
     prefit_start,
     recipe_model,
-    standardised_problem,
-    start_entries,
 )
 from .base import PHSLightningModule
+from .one_recipe import recipe_checks, recipe_problem
 from .progress import EvaluationBar
 
 __all__ = ["ExactPHSLightningModule"]
@@ -136,20 +132,8 @@ class ExactPHSLightningModule(PHSLightningModule):
             if hp.get("start", "prefit") == "prefit":
                 prefit_start(model)
             return model
-        if data.units is not None:
-            raise ConfigError("data.standardize: the one recipe standardises its problem itself; set it to false")
-        if not torch.equal(data.x, data.estimate.x_smooth):
-            raise ConfigError("data.states: the one recipe (model.recipe: robust) regresses on the time-GP's smoothed "
-                              "states (its errors-in-variables noise accounts for their errors); set data.states: "
-                              "smoothed, or model.recipe: paper")
-        if data.joint is None and any(data.estimate.hyperparameters):  # estimated derivatives without their error model
-            raise ConfigError("data: the one recipe (model.recipe: robust) needs the derivatives' joint error model: "
-                              "PHSDataModule.training_data(error_model=True), or prepare_data(..., "
-                              "error_model='matern52'); or set model.recipe: paper")
-        problem = standardised_problem(data.estimate, data.joint, data.u, structure, hp.noise)
-        prefit = start_entries(problem, structure, degree=hp.degree, warn_rel_std=hp.warn_rel_std, start=hp.start)
-        for message in prefit.warnings:
-            warnings.warn(message, UserWarning, stacklevel=2)
+        problem, prefit = recipe_problem(data, structure, noise=hp.noise, degree=hp.degree, warn_rel_std=hp.warn_rel_std,
+                                         start=hp.start)
         self._recipe_state = {"problem": problem, "jacobian": prefit.jacobian, "prefit": entry_values(structure)}
         self.fit_warnings = list(prefit.warnings)
         return recipe_model(problem, structure, prefit.jacobian)
@@ -245,13 +229,9 @@ class ExactPHSLightningModule(PHSLightningModule):
         """The robust recipe's checks (step 5): entries at a bound, entries the GP fit moved far from the pre-fit."""
         if self.recipe != "robust" or self.model is None:
             return
-        messages = boundary_messages(self.model.structure)
-        if self._recipe_state is not None:
-            messages += entry_disagreements(self.model.data_structure, self._recipe_state["prefit"],
-                                            self.hparams.disagreement)
-        for message in messages:
-            if self._trainer is None or self.trainer.is_global_zero:
-                warnings.warn(message, UserWarning, stacklevel=2)
+        prefit = None if self._recipe_state is None else self._recipe_state["prefit"]
+        messages = recipe_checks(self.model.structure, self.model.data_structure, prefit, self.hparams.disagreement,
+                                 warn=self._trainer is None or self.trainer.is_global_zero)
         self.fit_warnings = list(dict.fromkeys(self.fit_warnings + messages))
 
     def fit_record(self) -> dict[str, Any]:

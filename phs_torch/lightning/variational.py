@@ -16,6 +16,14 @@ Everything the model needs is in ``state_dict``; the checkpoint adds only ``num_
 number of inducing points, so that ``load_phs_checkpoint`` builds a skeleton and loads the state
 (and, for standardised second-order data, the data's units: ``payload["units"]``).
 
+``recipe: robust`` (default) trains by the one recipe (:func:`~phs_torch.training.identify` with
+``model="variational"``): the data module estimates the derivatives with the banded joint error model
+(time-GP windows of ``window`` points), :meth:`build_model` standardises the problem and runs the pre-fit,
+:meth:`initial_fit` the first exact fit on a thinned subset (its hyperparameters start the variational model, its
+vector field's Jacobian enters the banded errors-in-variables noise), the epochs are L-BFGS steps on the collapsed
+bound with that noise, and the end of ``fit`` warns about entries at a bound or far from the pre-fit.
+``recipe: paper`` is the model as below, on the data's (or the second-order units') own scale.
+
 ``fit_mode: collapsed`` trains instead by L-BFGS on the collapsed (Titsias) bound of all the data at
 once (:func:`phs_torch.training.fit_collapsed`; one epoch = one L-BFGS step of ``max_iter``
 iterations, the loader a single full batch in time order), q(v) set to its optimum after each epoch;
@@ -36,18 +44,25 @@ from torch.utils.data import TensorDataset
 from ..data import PHSData, as_dataset
 from ..errors import ConfigError
 from ..models import VariationalPHSModel, as_hamiltonian_mean, linear_start
-from ..noise import RegressionNoise
+from ..noise import BandedNoise, RegressionNoise
+from ..structure import Standardisation, StandardisedStructure
 from ..training import (
+    NOISE_MODELS,
     VARIATIONAL_DEFAULTS,
+    coarse_fit,
     collapsed_bound,
     collapsed_warm_start,
+    entry_values,
     lbfgs,
     set_optimal_variational_distribution,
     split_variational_parameters,
     variational_elbo_loss,
+    start_hyperparameters,
     variational_optimizers,
+    variational_recipe_model,
 )
 from .base import PHSLightningModule
+from .one_recipe import recipe_checks, recipe_problem
 
 __all__ = ["VariationalPHSLightningModule"]
 
@@ -57,6 +72,11 @@ class VariationalPHSLightningModule(PHSLightningModule):
 
     Args:
         structure: the structure spec ``{n, J, R, G}`` (:mod:`phs_torch.structure.spec`).
+        recipe: ``"robust"`` (default, the one recipe: see the module doc; ``fit_mode: collapsed``) or ``"paper"``.
+        start, noise, coarse_points, degree, warn_rel_std, disagreement: the one recipe's settings, as for
+            :class:`~phs_torch.lightning.ExactPHSLightningModule` (``max_iter`` also bounds the first fit).
+        window, band: the one recipe's time-GP windows (points) and error-model band (lags; None: 3 time-GP
+            lengthscales, clamped to [4, 32]).
         num_inducing: number of inducing points M (k-means centres of the training states).
         lr: Adam learning rate (all parameters, or all but q(v) with natural gradients).
         natural_lr: natural-gradient step size for q(v) (``variational_distribution: natural``).
@@ -75,8 +95,8 @@ class VariationalPHSLightningModule(PHSLightningModule):
             Without it, Adam must move the signal variance far from its data-based start and
             converges slowly. Not run when the Trainer restores a checkpoint (``ckpt_path``). Under
             DDP every rank runs it on the same subset (deterministic). Not used with ``fit_mode: collapsed``.
-        fit_mode: ``"elbo"`` (minibatch ELBO, default) or ``"collapsed"`` (full-batch L-BFGS on the
-            collapsed bound, see the module doc; needs ``data.batch_size: null``).
+        fit_mode: ``"elbo"`` (minibatch ELBO, the paper recipe's default) or ``"collapsed"`` (full-batch L-BFGS on
+            the collapsed bound, see the module doc; needs ``data.batch_size: null``; the one recipe's).
         max_iter: L-BFGS iterations per epoch in ``collapsed`` mode.
         hamiltonian_mean: the prior mean of H as a spec, e.g. ``{type: kinetic, velocity: [1]}``
             (:func:`phs_torch.models.as_hamiltonian_mean`).
@@ -91,6 +111,7 @@ class VariationalPHSLightningModule(PHSLightningModule):
     def __init__(
         self,
         structure: dict[str, Any],
+        recipe: Literal["robust", "paper"] = "robust",
         num_inducing: int = 64,
         lr: float = VARIATIONAL_DEFAULTS.lr,
         natural_lr: float = VARIATIONAL_DEFAULTS.natural_lr,
@@ -100,13 +121,47 @@ class VariationalPHSLightningModule(PHSLightningModule):
         derivative_noise: bool = True,
         inducing_seed: int = 0,
         warm_start_points: int | None = VARIATIONAL_DEFAULTS.warm_start_points,
-        fit_mode: Literal["elbo", "collapsed"] = "elbo",
+        fit_mode: Literal["elbo", "collapsed"] | None = None,
         max_iter: int = 200,
         hamiltonian_mean: dict[str, Any] | None = None,
         regression_noise: dict[str, Any] | None = None,
         linear_start: bool = False,
+        start: Literal["given", "prefit"] = "prefit",
+        noise: Literal["errors_in_variables", "derivatives", "diagonal"] = "errors_in_variables",
+        coarse_points: int = 150,
+        degree: int = 4,
+        warn_rel_std: float = 0.25,
+        disagreement: float = 3.0,
+        window: int = 256,
+        band: int | None = None,
     ) -> None:
         super().__init__(structure)
+        if recipe not in ("robust", "paper"):
+            raise ConfigError(f"model.recipe: must be 'robust' (the one recipe) or 'paper'; got {recipe!r}")
+        if fit_mode is None:
+            fit_mode = "collapsed" if recipe == "robust" else "elbo"
+        if recipe == "robust":
+            if fit_mode != "collapsed":
+                raise ConfigError("model.fit_mode: the one recipe (model.recipe: robust) trains the variational model "
+                                  "by the collapsed bound with the banded error model: set fit_mode: collapsed (or "
+                                  "model.recipe: paper for the minibatch ELBO)")
+            for name, value in (("regression_noise", regression_noise), ("hamiltonian_mean", hamiltonian_mean)):
+                if value is not None:
+                    raise ConfigError(f"model.{name}: not part of the one recipe (its noise is the banded "
+                                      "errors-in-variables model, its prior mean zero); set model.recipe: paper")
+            if linear_start:
+                raise ConfigError("model.linear_start: the one recipe starts at its polynomial-H pre-fit; set it to "
+                                  "false (or model.recipe: paper)")
+        if start not in ("given", "prefit"):
+            raise ConfigError(f"model.start: must be 'given' or 'prefit'; got {start!r}")
+        if noise not in NOISE_MODELS:
+            raise ConfigError(f"model.noise: must be one of {list(NOISE_MODELS)}; got {noise!r}")
+        if isinstance(coarse_points, bool) or not isinstance(coarse_points, int) or coarse_points < 10:
+            raise ConfigError(f"model.coarse_points: must be an int >= 10; got {coarse_points!r}")
+        if isinstance(window, bool) or not isinstance(window, int) or window < 16:
+            raise ConfigError(f"model.window: must be an int >= 16; got {window!r}")
+        if band is not None and (isinstance(band, bool) or not isinstance(band, int) or not 1 <= band < window // 2):
+            raise ConfigError(f"model.band: must be null or an int in [1, window / 2); got {band!r}")
         if isinstance(num_inducing, bool) or num_inducing < 1:
             raise ConfigError(f"model.num_inducing: must be a positive int; got {num_inducing!r}")
         if not lr > 0:
@@ -137,11 +192,27 @@ class VariationalPHSLightningModule(PHSLightningModule):
         except (TypeError, ValueError) as err:
             raise ConfigError(f"model.regression_noise: {err}") from err
         self.save_hyperparameters()
+        self.hparams.fit_mode = fit_mode
         self.automatic_optimization = variational_distribution == "cholesky" or fit_mode == "collapsed"
         self.num_data: int | None = None  # training points N (the ELBO's num_data is N n)
         self.units: dict[str, Any] | None = None  # the data's standardised units (second-order data)
         self._trajectory: Tensor | None = None  # the rows' trajectory ids (collapsed mode)
         self._last_batch: dict[str, Tensor] | None = None
+        self._recipe_state: dict[str, Any] | None = None  # the one recipe's problem, pre-fit Jacobian and values
+        self.banded_noise: BandedNoise | None = None  # the one recipe's noise of the training rows
+        self.fit_warnings: list[str] = []
+
+    @property
+    def recipe(self) -> str:
+        return self.hparams.get("recipe", "paper")  # (checkpoints written before the one recipe: the paper's)
+
+    @property
+    def needs_error_model(self) -> bool:
+        return self.recipe == "robust"
+
+    @property
+    def error_model_options(self) -> dict[str, int | None]:
+        return {"window": self.hparams.window, "band": self.hparams.band} if self.recipe == "robust" else {}
 
     # ------------------------------------------------------------------ model
     def _model_options(self) -> dict[str, Any]:
@@ -152,6 +223,15 @@ class VariationalPHSLightningModule(PHSLightningModule):
     def build_model(self, data: PHSData) -> VariationalPHSModel:
         hp = self.hparams
         self.num_data = data.num_points
+        if self.recipe == "robust":
+            structure = self.new_structure()
+            problem, prefit = recipe_problem(data, structure, noise=hp.noise, degree=hp.degree,
+                                             warn_rel_std=hp.warn_rel_std, start=hp.start)
+            self._recipe_state = {"problem": problem, "jacobian": prefit.jacobian, "prefit": entry_values(structure)}
+            self.fit_warnings = list(prefit.warnings)
+            model, self.banded_noise = variational_recipe_model(problem, structure, prefit.jacobian, {},
+                                                                num_inducing=hp.num_inducing, seed=hp.inducing_seed)
+            return model
         self.units = None if data.units is None else data.units.to_dict()
         trajectory = data.estimate.trajectory
         self._trajectory = trajectory if trajectory.shape[0] == data.num_points else None
@@ -164,8 +244,20 @@ class VariationalPHSLightningModule(PHSLightningModule):
                                              **self._model_options())
 
     def initial_fit(self, data: PHSData) -> None:
-        """The collapsed warm start (``warm_start_points``, ELBO mode), on the model's device."""
+        """The one recipe's first fit on a thinned subset (its hyperparameters start the model, its vector field's
+        Jacobian enters the banded noise); for the paper recipe the collapsed warm start (``warm_start_points``,
+        ELBO mode), on the model's device."""
         hp = self.hparams
+        if self.recipe == "robust":
+            if self._recipe_state is None:
+                return
+            model, recipe = self._require_model(), self._recipe_state
+            problem = recipe["problem"]
+            state, jacobian, _ = coarse_fit(problem, model.data_structure, recipe["jacobian"],
+                                            coarse_points=hp.coarse_points, max_iter=hp.max_iter)
+            start_hyperparameters(model, state)
+            self.banded_noise = problem.banded_noise(jacobian)
+            return
         if hp.warm_start_points is None or hp.fit_mode == "collapsed":
             return
         model = self._require_model()
@@ -183,9 +275,17 @@ class VariationalPHSLightningModule(PHSLightningModule):
     def restore_model(self, payload: Mapping[str, Any]) -> None:
         self.num_data = int(payload["num_data"])
         self.units = payload.get("units")
-        if self.model is None:  # a skeleton; load_state_dict then sets every value
-            Z = torch.zeros(int(payload["num_inducing"]), self.structure_spec["n"], dtype=torch.float64)
-            self.model = VariationalPHSModel(Z, self.new_structure(), **self._model_options())
+        self._recipe_state = None
+        if self.model is None:  # a skeleton; load_state_dict then sets every value (the units transform too)
+            n = self.structure_spec["n"]
+            Z = torch.zeros(int(payload["num_inducing"]), n, dtype=torch.float64)
+            structure = self.new_structure()
+            if self.recipe == "robust":
+                structure = StandardisedStructure(structure, Standardisation.identity(n))
+            options = self._model_options()
+            if self.recipe == "robust":
+                options["learn_inducing_locations"] = False
+            self.model = VariationalPHSModel(Z, structure, **options)
 
     # ------------------------------------------------------------------ training
     def _mll(self) -> gpytorch.mlls.VariationalELBO:
@@ -218,13 +318,30 @@ class VariationalPHSLightningModule(PHSLightningModule):
 
     def _collapsed_terms(self, batch: dict[str, Tensor]) -> dict[str, Any]:
         """Keyword arguments of the collapsed bound for the full batch (its rows in time order)."""
-        x, y, noise = self._batch_terms(batch)
+        x = batch["x"]
         N = self.num_data
         if x.shape[0] != N:
             raise ConfigError(f"data.batch_size: model.fit_mode collapsed trains full-batch on all {N} points but got a "
                               f"batch of {x.shape[0]}; set data.batch_size to null")
+        if self.recipe == "robust":  # the standardised problem's rows with the banded noise (not the batch's)
+            return self._recipe_terms()
+        x, y, noise = self._batch_terms(batch)
         ids = None if self._trajectory is None else self._trajectory.to(x.device)
         return {"x": x, "y": y, "noise": noise, "regression_noise": self.regression_noise, "trajectory": ids}
+
+    def _recipe_terms(self) -> dict[str, Any]:
+        """The one recipe's collapsed-bound arguments: the standardised rows and the banded noise, on the model's
+        device."""
+        if self._recipe_state is None or self.banded_noise is None:
+            raise RuntimeError("the one recipe's training rows are not here (a restored module): build it from data "
+                               "to train it")
+        model = self._require_model()
+        ref = next(model.parameters())
+        problem = self._recipe_state["problem"]
+        X, DX = problem.X.to(ref), problem.DX.to(ref)
+        U = None if problem.U is None else problem.U.to(ref)
+        self.banded_noise.to(ref.device)
+        return {"x": X, "y": model.regression_targets(X, DX, U), "banded_noise": self.banded_noise}
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor | None:
         model = self._require_model()
@@ -274,6 +391,15 @@ class VariationalPHSLightningModule(PHSLightningModule):
         values = self.learned_values()
         self.log_dict({k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}, sync_dist=True)
 
+    def on_fit_end(self) -> None:
+        """The one recipe's checks (step 5): entries at a bound, entries the fit moved far from the pre-fit."""
+        if self.recipe != "robust" or self.model is None:
+            return
+        prefit = None if self._recipe_state is None else self._recipe_state["prefit"]
+        messages = recipe_checks(self.model.structure, self.model.data_structure, prefit, self.hparams.disagreement,
+                                 warn=self._trainer is None or self.trainer.is_global_zero)
+        self.fit_warnings = list(dict.fromkeys(self.fit_warnings + messages))
+
     def fit_record(self) -> dict[str, Any]:
         """The last epoch's loss (the mean negative ELBO per output of its minibatches, or in collapsed mode the
         negative collapsed bound at the epoch's end), the epochs and the optimizer."""
@@ -284,7 +410,7 @@ class VariationalPHSLightningModule(PHSLightningModule):
         if self.hparams.fit_mode == "collapsed":
             return {"objective": "negative collapsed (Titsias) bound per output, q(v) at its optimum", "loss": loss,
                     "epochs": epochs, "optimizer": f"L-BFGS ({self.hparams.max_iter} iterations per epoch)",
-                    "converged": None}
+                    "converged": None, "recipe": self.recipe}
         optimizer = "Adam" if self.automatic_optimization else "natural gradient (q(v)) + Adam"
         return {"objective": "negative ELBO per output (last epoch's mean)", "loss": loss, "epochs": epochs,
-                "optimizer": optimizer, "converged": None}
+                "optimizer": optimizer, "converged": None, "recipe": self.recipe}

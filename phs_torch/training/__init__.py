@@ -33,6 +33,8 @@ from .recipe import (
     recipe_model,
     standardised_problem,
     start_entries,
+    start_hyperparameters,
+    variational_recipe_model,
 )
 from .results import FitResult, VariationalFitResult
 from .storage import (
@@ -55,6 +57,8 @@ __all__ = [
     "Identification",
     "IdentificationFileError",
     "PrefitResult",
+    "start_hyperparameters",
+    "variational_recipe_model",
     "StructurePosterior",
     "VariationalDefaults",
     "VariationalFitResult",

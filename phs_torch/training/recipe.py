@@ -47,7 +47,7 @@ from .exact import fit_exact
 from .prefit import PrefitResult, field_jacobian, prefit_structure, structure_parameters
 
 __all__ = ["NOISE_MODELS", "NoiseModel", "RecipeProblem", "attach_basis_prior", "coarse_fit", "entry_disagreements", "entry_values",
-           "hamiltonian_base_kernel", "recipe_model", "standardised_problem", "start_entries", "variational_recipe_model"]
+           "hamiltonian_base_kernel", "recipe_model", "standardised_problem", "start_entries", "start_hyperparameters", "variational_recipe_model"]
 
 NoiseModel = Literal["errors_in_variables", "derivatives", "diagonal"]
 NOISE_MODELS: tuple[str, ...] = ("errors_in_variables", "derivatives", "diagonal")
@@ -219,13 +219,19 @@ def variational_recipe_model(problem: RecipeProblem, structure: PHSStructure, ja
                                 learn_inducing_locations=False,
                                 hamiltonian_mean=None if hamiltonian_mean is None
                                 else DataUnitsEnergy(hamiltonian_mean, problem.standardisation)).to(X)
+    start_hyperparameters(model, start)
+    return model, problem.banded_noise(jacobian)
+
+
+def start_hyperparameters(model: VariationalPHSModel, start: dict[str, Tensor]) -> None:
+    """Set the variational ``model``'s kernel hyperparameters and learned i.i.d. noise to those of ``start`` (the
+    :func:`coarse_fit` state of an exact model of the same problem; entries it does not have are kept)."""
     for name in ("covar_module", "likelihood"):  # (per submodule: gpytorch's strategy refuses a partial state)
         part = getattr(model, name)
         own = part.state_dict()
         prefix = name + "."
         part.load_state_dict({k[len(prefix):]: v for k, v in start.items() if k.startswith(prefix)
                               and k[len(prefix):] in own and own[k[len(prefix):]].shape == v.shape}, strict=False)
-    return model, problem.banded_noise(jacobian)
 
 
 def coarse_fit(problem: RecipeProblem, structure: PHSStructure, jacobian: Tensor | None, *, coarse_points: int = 150,

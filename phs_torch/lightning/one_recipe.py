@@ -1,0 +1,62 @@
+"""The one recipe's steps as the Lightning modules run them: the problem of a data module's training data (with
+the recipe's checks of those data) and the checks at the end of a fit. Both modules call these, and through them
+the step functions of :mod:`phs_torch.training.recipe` that :func:`~phs_torch.training.identify` runs."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Literal
+
+import torch
+from torch import nn
+
+from ..data import PHSData
+from ..errors import ConfigError
+from ..structure import PHSStructure
+from ..training import (
+    PrefitResult,
+    RecipeProblem,
+    boundary_messages,
+    entry_disagreements,
+    standardised_problem,
+    start_entries,
+)
+
+__all__ = ["recipe_problem", "recipe_checks"]
+
+
+def recipe_problem(data: PHSData, structure: PHSStructure, *, noise: str, degree: int, warn_rel_std: float,
+                   start: Literal["prefit", "given"]) -> tuple[RecipeProblem, PrefitResult]:
+    """Steps 2 and 3 on a data module's ``data`` (refused with a :class:`~phs_torch.errors.ConfigError` naming the
+    setting when they are not what the recipe needs: standardised second-order data, observed states, derivatives
+    without their error model): the standardised problem and the pre-fit (its warnings issued), which sets the
+    learnable entries of ``structure``."""
+    if data.units is not None:
+        raise ConfigError("data.standardize: the one recipe standardises its problem itself; set it to false")
+    if not torch.equal(data.x, data.estimate.x_smooth):
+        raise ConfigError("data.states: the one recipe (model.recipe: robust) regresses on the time-GP's smoothed "
+                          "states (its errors-in-variables noise accounts for their errors); set data.states: "
+                          "smoothed, or model.recipe: paper")
+    if data.joint is None and any(data.estimate.hyperparameters):  # estimated derivatives without their error model
+        raise ConfigError("data: the one recipe (model.recipe: robust) needs the derivatives' joint error model: "
+                          "PHSDataModule.training_data(error_model=True), or prepare_data(..., "
+                          "error_model='matern52'); or set model.recipe: paper")
+    problem = standardised_problem(data.estimate, data.joint, data.u, structure, noise)  # type: ignore[arg-type]
+    prefit = start_entries(problem, structure, degree=degree, warn_rel_std=warn_rel_std, start=start)
+    for message in prefit.warnings:
+        warnings.warn(message, UserWarning, stacklevel=3)
+    return problem, prefit
+
+
+def recipe_checks(structure: nn.Module, data_structure: PHSStructure, prefit: dict[str, torch.Tensor] | None,
+                  disagreement: float, warn: bool = True) -> list[str]:
+    """Step 5 at the end of a fit: the entries of the model's ``structure`` at a bound, and those of its
+    ``data_structure`` the GP fit moved more than ``disagreement`` times from their ``prefit`` values (None: not
+    checked, e.g. after a restore); each a warning when ``warn``."""
+    messages = boundary_messages(structure)
+    if prefit is not None:
+        messages += entry_disagreements(data_structure, prefit, disagreement)
+    if warn:
+        for message in messages:
+            warnings.warn(message, UserWarning, stacklevel=3)
+    return messages
