@@ -40,7 +40,7 @@ _MAX_FIT_POINTS = 150
 _SEGMENT_STEP = 3  # windowed estimates: hyperparameters on segments of 3 x 150 points, every third one
 _SEGMENTS = 3
 _BAND_LENGTHSCALES = 3.0  # the band of the error model: 3 time-GP lengthscales (in sample steps), clamped
-_MIN_BAND, _MAX_BAND = 4, 32
+_MIN_BAND, _MAX_BAND = 4, 16
 
 
 class _Hyper(torch.nn.Module):
@@ -123,7 +123,8 @@ def _fit_segments(s: Tensor, y: Tensor, max_iter: int, kind: str) -> _Hyper:
 
 def band_width(ell: Tensor, s: Tensor) -> int:
     """The error model's band w for lengthscales ``ell (n,)`` at times ``s (N,)``: 3 lengthscales of the
-    longest component in median sample steps, clamped to [4, 32]."""
+    longest component in median sample steps, clamped to [4, 16] (wider bands changed no learned entry on
+    the generalisation suite's systems, ``experiments/generalisation.py``, at a cost growing like its cube)."""
     steps = float(ell.max() / (s[1:] - s[:-1]).median()) if s.numel() > 1 else 1.0
     return int(min(max(math.ceil(_BAND_LENGTHSCALES * steps), _MIN_BAND), _MAX_BAND))
 

@@ -76,7 +76,7 @@ class VariationalPHSLightningModule(PHSLightningModule):
         start, noise, coarse_points, degree, warn_rel_std, disagreement: the one recipe's settings, as for
             :class:`~phs_torch.lightning.ExactPHSLightningModule` (``max_iter`` also bounds the first fit).
         window, band: the one recipe's time-GP windows (points) and error-model band (lags; None: 3 time-GP
-            lengthscales, clamped to [4, 32]).
+            lengthscales, clamped to [4, 16]).
         num_inducing: number of inducing points M (k-means centres of the training states).
         lr: Adam learning rate (all parameters, or all but q(v) with natural gradients).
         natural_lr: natural-gradient step size for q(v) (``variational_distribution: natural``).

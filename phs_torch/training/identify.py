@@ -83,7 +83,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             module doc; no basis prior).
         num_inducing: inducing values of H of the variational model (k-means centres of the smoothed states).
         window, band: the variational model's time-GP windows (points) and error-model band (lags; default 3
-            time-GP lengthscales, clamped to [4, 32]).
+            time-GP lengthscales, clamped to [4, 16]).
 
         hamiltonian_mean: a known part of the energy, a torch function of the data's states ``(..., n) -> (...)``
             (grey-box): the GP's prior mean, so that the GP learns the residual energy H - H_known and every

@@ -27,6 +27,7 @@ from typing import NamedTuple
 
 import torch
 from torch import Tensor
+from torch.utils.checkpoint import checkpoint
 
 from ..models import VariationalPHSModel
 from ..noise import RegressionNoise, block_innovations
@@ -153,13 +154,17 @@ def banded_statistics(model: VariationalPHSModel, x: Tensor, y: Tensor, band: Te
     step = max(64, min(chunk, _BAND_ENTRIES // width))
     AiA, Aiy = y.new_zeros(M, M), y.new_zeros(M)
     yiy = logdet = trace = torch.zeros((), dtype=y.dtype, device=y.device)
-    for a in range(0, x.shape[0], step):
-        r = banded_rows(model, L, x, y, band, position, scale, white,
-                        torch.arange(a, min(x.shape[0], a + step), device=x.device))
+
+    def chunk_statistics(L: Tensor, white: Tensor | float, rows: Tensor) -> tuple[Tensor, ...]:
+        r = banded_rows(model, L, x, y, band, position, scale, white, rows)
         A = r.A.reshape(M, -1)
-        AiA = AiA + A @ A.T
-        Aiy = Aiy + A @ r.y.reshape(-1)
-        yiy = yiy + r.y.square().sum()
-        logdet = logdet + r.logdet.sum()
-        trace = trace + r.prior.sum() - A.square().sum()
+        return A @ A.T, A @ r.y.reshape(-1), r.y.square().sum(), r.logdet.sum(), r.prior.sum() - A.square().sum()
+
+    for a in range(0, x.shape[0], step):
+        rows = torch.arange(a, min(x.shape[0], a + step), device=x.device)
+        # recomputed in the backward pass (activation checkpointing): the graph keeps O(chunk), not O(N w^2)
+        parts = checkpoint(chunk_statistics, L, white, rows, use_reentrant=False) if torch.is_grad_enabled() \
+            else chunk_statistics(L, white, rows)
+        AiA, Aiy = AiA + parts[0], Aiy + parts[1]
+        yiy, logdet, trace = yiy + parts[2], logdet + parts[3], trace + parts[4]
     return {"L": L, "AiA": AiA, "Aiy": Aiy, "yiy": yiy, "logdet": logdet, "trace": trace}
