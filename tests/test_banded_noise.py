@@ -157,3 +157,31 @@ def test_identify_variational_refuses_what_it_cannot_do():
         identify(t, x, structure, model="variational", basis_degree=2)
     with pytest.raises(ValueError, match="`model`"):
         identify(t, x, structure, model="sparse")
+
+
+def test_banded_elbo_at_the_optimal_q_is_the_collapsed_bound(two_trajectories):
+    """The minibatch ELBO of the banded noise, summed over blocks, equals the collapsed bound at q = q*; and
+    fit_variational with it trains (the loss falls) from the prior."""
+    from phs_torch.training import fit_variational, set_optimal_variational_distribution
+    from phs_torch.training.variational import banded_elbo_loss
+    from torch.utils.data import TensorDataset
+
+    estimate, joint, jacobian = two_trajectories
+    position = trajectory_positions(estimate.trajectory)
+    noise = BandedNoise(errors_in_variables_band(BandedJoint.from_dense(joint, 6), position, jacobian), position)
+    structure = PHSStructure(2, J=[[0, 1], [-1, 0]], R=[[0, 0], [0, 0.1]])
+    model = VariationalPHSModel(select_inducing_points(estimate.x_smooth, 12), structure, learn_inducing_locations=False)
+    model.likelihood.noise = 1e-2
+    x, y = estimate.x_smooth, estimate.dx
+    with torch.no_grad():
+        set_optimal_variational_distribution(model, x, y, banded_noise=noise)
+        bound = float(collapsed_bound(model, x, y, banded_noise=noise))
+        N = x.shape[0]
+        blocks = [torch.arange(a, min(N, a + 16)) for a in range(0, N, 16)]
+        total = sum(float(banded_elbo_loss(model, x, y, noise, rows)) * rows.numel() for rows in blocks) / N
+    assert math.isclose(-total, bound, rel_tol=1e-9)
+    rows = TensorDataset(x, y, x.new_zeros(N, 0), torch.zeros_like(x))
+    fresh = VariationalPHSModel(select_inducing_points(x, 12), PHSStructure(2, J=[[0, 1], [-1, 0]], R=[[0, 0], [0, 0.1]]),
+                                learn_inducing_locations=False)
+    result = fit_variational(fresh, rows, epochs=30, batch_size=16, lr=0.01, banded_noise=noise, warm_start_points=None)
+    assert result.losses[-1] < result.losses[0] - 0.5

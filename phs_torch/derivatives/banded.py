@@ -75,18 +75,22 @@ class BandedJoint:
 
 
 def banded_joint_posterior(kind: str, s: Tensor, y: Tensor, ell: Tensor, sf2: Tensor, s2: Tensor, c: Tensor, *,
-                           width: int, window: int, chunk: int = 64) -> tuple[Tensor, Tensor, list[Tensor]]:
+                           width: int, window: int, overlap: int | None = None,
+                           chunk: int = 16) -> tuple[Tensor, Tensor, list[Tensor]]:
     r"""Posterior means ``x, dx (n, N)`` and the band ``[xx, dx, xd, dd]`` (each ``(n, N, width + 1)``) of one
     trajectory's time-GP (per-component hyperparameters ``(n,)`` as for
     :func:`~phs_torch.derivatives.joint_posterior`) at times ``s (N,)`` for data ``y (n, N)``, from the exact
-    posteriors of windows of ``window`` points overlapping by ``2 width`` (see the module doc), ``chunk`` windows
-    per batched Cholesky."""
+    posteriors of windows of ``window`` points overlapping by ``overlap`` (at least and by default ``2 width``; see
+    the module doc), ``chunk`` windows per batched Cholesky."""
     n, N = y.shape
     if N <= window:  # one window: the exact posterior
         post = joint_posterior(kind, s, y, ell, sf2, s2, c)
         return post["x"], post["dx"], [lags_of(post["Cxx"], width), lags_of(post["Cdx"], width),
                                        lags_of(post["Cdx"].mT, width), lags_of(post["Cdd"], width)]
-    starts, bounds, W = window_layout(N, window, 2 * width)
+    overlap = max(2 * width, overlap or 0)
+    if overlap >= window:
+        raise ValueError(f"`window` ({window}) must exceed the overlap ({overlap}, at least twice the band {width})")
+    starts, bounds, W = window_layout(N, window, overlap)
     owner = torch.repeat_interleave(torch.arange(starts.shape[0]), bounds[1:] - bounds[:-1])
     local = torch.arange(N) - starts[owner]  # each row's index in the window that keeps it
     x_mean, dx_mean = y.new_empty(n, N), y.new_empty(n, N)

@@ -130,8 +130,9 @@ def band_width(ell: Tensor, s: Tensor) -> int:
 
 
 def estimate_derivatives_matern(t: Any, x: Any, *, max_iter: int = 100, dtype: torch.dtype = torch.float64,
-                                kind: str = "matern52", window: int | None = None,
-                                band: int | None = None) -> tuple[DerivativeEstimate, TimeGPJoint | BandedJoint]:
+                                kind: str = "matern52", window: int | None = None, band: int | None = None,
+                                hyperparameters: list[dict[str, Tensor]] | None = None,
+                                ) -> tuple[DerivativeEstimate, TimeGPJoint | BandedJoint]:
     """Derivative estimates of the trajectories ``t`` (list of ``(N_k,)``) / ``x`` (list of ``(N_k, n)``) by a
     Matern time-GP (see the module doc; ``kind``: ``"matern52"`` or the smoother ``"matern72"``): the
     :class:`DerivativeEstimate` (marginal variances and, without ``window``, the per-component ``dx_cov``) and its
@@ -139,7 +140,8 @@ def estimate_derivatives_matern(t: Any, x: Any, *, max_iter: int = 100, dtype: t
     ``window`` the :class:`~phs_torch.derivatives.banded.BandedJoint` of lags up to ``band`` (default
     :func:`band_width` of the first trajectory), trajectories longer than ``window`` points computed in windows
     (:func:`~phs_torch.derivatives.banded.banded_joint_posterior`, hyperparameters from :func:`_fit_segments`) in
-    O(N window^2) time and O(N band) memory."""
+    O(N window^2) time and O(N band) memory; ``hyperparameters`` (with ``window``): per trajectory the data-unit
+    dict of an earlier estimate (its ``hyperparameters``) instead of fitting them."""
     if kind not in ("matern52", "matern72"):
         raise ValueError(f"`kind` must be 'matern52' or 'matern72'; got {kind!r}")
     if window is not None and (isinstance(window, bool) or not isinstance(window, int) or window < 16):
@@ -147,8 +149,10 @@ def estimate_derivatives_matern(t: Any, x: Any, *, max_iter: int = 100, dtype: t
     if band is not None and (isinstance(band, bool) or not isinstance(band, int) or band < 1):
         raise ValueError(f"`band` must be None or a positive int; got {band!r}")
     ts, xs = validated_trajectories(t, x, dtype, None)
+    if hyperparameters is not None and (window is None or len(hyperparameters) != len(ts)):
+        raise ValueError(f"`hyperparameters` needs `window` and one dict per trajectory ({len(ts)})")
     if window is not None:
-        return _windowed(ts, xs, max_iter, kind, window, band)
+        return _windowed(ts, xs, max_iter, kind, window, band, hyperparameters)
     smoothed, hypers, covs = [], [], []
     joint = TimeGPJoint([], [], [])
     for tk, xk in zip(ts, xs):
@@ -174,31 +178,39 @@ def estimate_derivatives_matern(t: Any, x: Any, *, max_iter: int = 100, dtype: t
     return assemble_estimate(ts, xs, smoothed, hypers, covs), joint
 
 
-def _windowed(ts: list[Tensor], xs: list[Tensor], max_iter: int, kind: str, window: int,
-              band: int | None) -> tuple[DerivativeEstimate, BandedJoint]:
+def _windowed(ts: list[Tensor], xs: list[Tensor], max_iter: int, kind: str, window: int, band: int | None,
+              given: list[dict[str, Tensor]] | None = None) -> tuple[DerivativeEstimate, BandedJoint]:
     """:func:`estimate_derivatives_matern` with ``window``: the banded error model of every trajectory."""
     smoothed, hypers = [], []
     joint = BandedJoint([], [], [], [])
-    for tk, xk in zip(ts, xs):
+    for k, (tk, xk) in enumerate(zip(ts, xs)):
         N = tk.shape[0]
         a, b = segments(N, _SEGMENT_STEP * _MAX_FIT_POINTS, 1)[0]
         T = tk[b - 1] - tk[a]  # the time unit: the span of the central segment (the whole when it is short)
         mu, sd = xk.mean(0), xk.std(0)
         sd = torch.where(sd > 0, sd, torch.ones_like(sd))
         s, y = (tk - tk[0]) / T, ((xk - mu) / sd).mT.contiguous()
-        if N <= window:
-            step = -(-N // _MAX_FIT_POINTS)
-            p = _fit_matern(s[::step], y[:, ::step], max_iter, kind)
+        if given is not None:  # data units -> this trajectory's standardised units
+            h = {key: torch.as_tensor(v, dtype=xk.dtype, device=xk.device) for key, v in given[k].items()}
+            ell, sf2 = h["lengthscale"] / T, h["outputscale"] / sd.square()
+            s2, c = h["noise"] / sd.square(), (h["mean"] - mu) / sd
         else:
-            p = _fit_segments(s, y, max_iter, kind)
+            if N <= window:
+                step = -(-N // _MAX_FIT_POINTS)
+                p = _fit_matern(s[::step], y[:, ::step], max_iter, kind)
+            else:
+                p = _fit_segments(s, y, max_iter, kind)
+            ell, sf2, s2, c = (v.detach() for v in p.values())
         with torch.no_grad():
-            ell, sf2, s2, c = p.values()
             width = band if band is not None else band_width(ell, s)
             if band is None and joint.xx:
                 width = joint.width  # one band for all trajectories (the first one's)
-            if 2 * width >= window:
-                raise ValueError(f"`window` ({window}) must exceed twice the error model's band ({width})")
-            mean, dmean, (xx, dx, xd, dd) = banded_joint_posterior(kind, s, y, ell, sf2, s2, c, width=width, window=window)
+            # windows overlapping by 3 lengthscales on either side of the kept rows (the windowed entries then equal
+            # the exact posterior's closely, which the band's whitening needs), at least twice the band
+            steps = float(ell.max() / (s[1:] - s[:-1]).median()) if N > 1 else 1.0
+            overlap = max(2 * width, math.ceil(2 * _BAND_LENGTHSCALES * steps))
+            mean, dmean, (xx, dx, xd, dd) = banded_joint_posterior(kind, s, y, ell, sf2, s2, c, width=width,
+                                                                   window=max(window, 2 * overlap), overlap=overlap)
         rate = sd / T
         smoothed.append(((mu[:, None] + sd[:, None] * mean).mT, (sd.square()[:, None] * xx[..., 0]).mT.clamp_min(0),
                          (rate[:, None] * dmean).mT, (rate.square()[:, None] * dd[..., 0]).mT.clamp_min(0)))

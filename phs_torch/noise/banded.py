@@ -42,6 +42,23 @@ def _shifted(values: Tensor, position: Tensor, width: int) -> Tensor:
     return values[src]
 
 
+def _cholesky(A: Tensor) -> Tensor:
+    """Batched lower Cholesky factors of ``A (B, k, k)``; the few matrices that are not positive definite (a band
+    assembled from windows is PSD only up to the windows' error) get their eigenvalues raised to 1e-10 of their
+    largest first. (Written here: linear_operator's ``psd_safe_cholesky`` adds one absolute jitter to the whole
+    batch, too little for some matrices and too much for others.)"""
+    L, info = torch.linalg.cholesky_ex(A)
+    bad = info != 0
+    if not bool(bad.any()):
+        return L
+    vals, vecs = torch.linalg.eigh(A[bad])
+    floor = 1e-10 * vals.abs().amax(-1, keepdim=True).clamp_min(1e-300)
+    fixed = (vecs * vals.clamp_min(floor).unsqueeze(-2)) @ vecs.transpose(-1, -2)
+    L = L.clone()
+    L[bad] = torch.linalg.cholesky(0.5 * (fixed + fixed.transpose(-1, -2)))
+    return L
+
+
 def _local_positions(position: Tensor, read: Tensor) -> Tensor:
     """Positions of the ``read`` rows, capped where the row before in ``read`` is not the previous row (so that a
     gathered subset never reads across a gap as if the rows were consecutive)."""
@@ -119,10 +136,10 @@ def block_innovations(band: Tensor, position: Tensor, scale: Tensor | float = 1.
         W0 = torch.linalg.solve_triangular(LD, torch.eye(n, dtype=band.dtype, device=band.device).expand(N, n, n), upper=False)
         return W0[:, None], 2 * LD.diagonal(dim1=-2, dim2=-1).log().sum(-1)
     past, cross = past_blocks(noise, _local_positions(sub_pos, read), sub_rows)
-    Lp = torch.linalg.cholesky(past)
+    Lp = _cholesky(past)
     B = torch.cholesky_solve(cross.transpose(-1, -2), Lp).transpose(-1, -2)  # (N, n, w n)
     D = D - B @ cross.transpose(-1, -2)
-    LD = torch.linalg.cholesky(0.5 * (D + D.transpose(-1, -2)))
+    LD = _cholesky(0.5 * (D + D.transpose(-1, -2)))
     W0 = torch.linalg.solve_triangular(LD, torch.eye(n, dtype=band.dtype, device=band.device).expand(N, n, n), upper=False)
     Wd = -(W0 @ B).reshape(N, n, L - 1, n).permute(0, 2, 1, 3)  # (N, w, n, n)
     return torch.cat([W0[:, None], Wd], 1), 2 * LD.diagonal(dim1=-2, dim2=-1).log().sum(-1)
