@@ -6,49 +6,98 @@ H, so that every prediction is a physically valid port-Hamiltonian system. The r
 out in the data's units.
 """
 
-from .bands import TrajectoryBands, sample_identified, sample_rollout
-from .data import PHSData, as_dataset, prepare_data
-from .derivatives import (
-    DerivativeEstimate,
-    estimate_derivatives,
-    estimate_derivatives_windowed,
-    measured_derivatives,
-    smoothing_autocorrelation_time,
-)
-from .dynamics import PHSVectorField, rollout
-from .kernels import PHSKernel
-from .likelihoods import KnownNoiseGaussianLikelihood
-from .models import ExactPHSModel, KineticEnergy, VariationalPHSModel, linear_start, select_inducing_points
-from .noise import RegressionNoise
-from .sampling import HamiltonianSamples, sample_hamiltonians
-from .structure import (
-    ConstantMatrix,
-    DiagonalDissipation,
-    FactorDissipation,
-    InputMatrix,
-    PHSStructure,
-    SkewSymmetricMatrix,
-    Standardisation,
-    build_structure,
-)
-from .training import (
-    FitResult,
-    Identification,
-    StructurePosterior,
-    VariationalFitResult,
-    collapsed_bound,
-    exact_mll_loss,
-    fit_collapsed,
-    fit_exact,
-    fit_variational,
-    identify,
-    laplace_structure,
-    load_identification,
-    save_identification,
-    variational_elbo_loss,
-)
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
+
+#: the public names and the subpackage each comes from; a name's subpackage is imported when the name
+#: is first used (PEP 562), so that ``import phs_torch`` and the command line's ``--help`` load no torch
+_SOURCES: dict[str, str] = {
+    **dict.fromkeys(['TrajectoryBands', 'sample_identified', 'sample_rollout'], "bands"),
+    **dict.fromkeys(['PHSData', 'as_dataset', 'prepare_data'], "data"),
+    **dict.fromkeys([
+        'DerivativeEstimate', 'estimate_derivatives', 'estimate_derivatives_windowed',
+        'measured_derivatives', 'smoothing_autocorrelation_time',
+    ], "derivatives"),
+    **dict.fromkeys(['PHSVectorField', 'rollout'], "dynamics"),
+    **dict.fromkeys(['PHSKernel'], "kernels"),
+    **dict.fromkeys(['KnownNoiseGaussianLikelihood'], "likelihoods"),
+    **dict.fromkeys([
+        'ExactPHSModel', 'KineticEnergy', 'VariationalPHSModel', 'linear_start',
+        'select_inducing_points',
+    ], "models"),
+    **dict.fromkeys(['RegressionNoise'], "noise"),
+    **dict.fromkeys(['HamiltonianSamples', 'sample_hamiltonians'], "sampling"),
+    **dict.fromkeys([
+        'ConstantMatrix', 'DiagonalDissipation', 'FactorDissipation', 'InputMatrix', 'PHSStructure',
+        'SkewSymmetricMatrix', 'Standardisation', 'build_structure',
+    ], "structure"),
+    **dict.fromkeys([
+        'FitResult', 'Identification', 'StructurePosterior', 'VariationalFitResult',
+        'collapsed_bound', 'exact_mll_loss', 'fit_collapsed', 'fit_exact', 'fit_variational',
+        'identify', 'laplace_structure', 'load_identification', 'save_identification',
+        'variational_elbo_loss',
+    ], "training"),
+}
+
+if TYPE_CHECKING:  # what static checkers and IDEs see: the same names, imported eagerly
+    from .bands import TrajectoryBands, sample_identified, sample_rollout
+    from .data import PHSData, as_dataset, prepare_data
+    from .derivatives import (
+        DerivativeEstimate,
+        estimate_derivatives,
+        estimate_derivatives_windowed,
+        measured_derivatives,
+        smoothing_autocorrelation_time,
+    )
+    from .dynamics import PHSVectorField, rollout
+    from .kernels import PHSKernel
+    from .likelihoods import KnownNoiseGaussianLikelihood
+    from .models import ExactPHSModel, KineticEnergy, VariationalPHSModel, linear_start, select_inducing_points
+    from .noise import RegressionNoise
+    from .sampling import HamiltonianSamples, sample_hamiltonians
+    from .structure import (
+        ConstantMatrix,
+        DiagonalDissipation,
+        FactorDissipation,
+        InputMatrix,
+        PHSStructure,
+        SkewSymmetricMatrix,
+        Standardisation,
+        build_structure,
+    )
+    from .training import (
+        FitResult,
+        Identification,
+        StructurePosterior,
+        VariationalFitResult,
+        collapsed_bound,
+        exact_mll_loss,
+        fit_collapsed,
+        fit_exact,
+        fit_variational,
+        identify,
+        laplace_structure,
+        load_identification,
+        save_identification,
+        variational_elbo_loss,
+    )
+
+
+def __getattr__(name: str) -> Any:
+    source = _SOURCES.get(name)
+    if source is None:
+        raise AttributeError(f"module 'phs_torch' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{source}", __name__), name)
+    globals()[name] = value  # later look-ups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_SOURCES})
 
 __all__ = [
     "ConstantMatrix",

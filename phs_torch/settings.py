@@ -19,9 +19,6 @@ import os
 from collections.abc import Iterator
 from contextlib import ExitStack, contextmanager
 
-import gpytorch
-import torch
-
 __all__ = [
     "MAX_CHOLESKY_SIZE",
     "NUM_THREADS_ENV",
@@ -46,6 +43,8 @@ SMALL_MACHINE_CORES = 2
 @contextmanager
 def exact_computations() -> Iterator[None]:
     """Deterministic linear algebra: Cholesky solves and log-determinants, never CG or Lanczos."""
+    import gpytorch  # here, not at the top: the command line reads this module's constants before any torch
+
     with ExitStack() as stack:
         stack.enter_context(gpytorch.settings.max_cholesky_size(MAX_CHOLESKY_SIZE))
         stack.enter_context(
@@ -87,6 +86,8 @@ def resolve_num_threads(num_threads: int | None = None) -> int | None:
 
 def apply_thread_policy(num_threads: int | None = None) -> int:
     """Set torch's CPU threads by the policy above; returns the number torch now uses."""
+    import torch
+
     threads = resolve_num_threads(num_threads)
     if threads is not None:
         torch.set_num_threads(threads)

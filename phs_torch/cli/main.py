@@ -17,27 +17,35 @@ LightningCLI subcommands driven by YAML configs (:mod:`phs_torch.cli.fit`); ``ro
 (:mod:`phs_torch.cli.configs`). Mistakes in options, configs, data files and checkpoints stop the
 command before any expensive work with one line naming the option, field or file (exit code 2), no
 traceback; a fit whose likelihood becomes non-finite says so the same way (exit code 1).
+
+A command's module is imported only when that command runs: ``--help``, ``--version`` and the short
+helps of the Lightning subcommands load neither torch nor Lightning. A new subcommand is a module of
+this package with ``main(argv: list[str])``, registered in :data:`COMMAND_MODULES` and described in
+:data:`phs_torch.cli.help.COMMANDS`.
 """
 
 from __future__ import annotations
 
+import importlib
 import sys
 import warnings
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+from .. import __version__
 from ..errors import ConfigError
 from .configs import resolve_config_arguments, shipped_configs
-from .fit import PHSCLI
 from .help import COMMANDS, lightning_help, main_help
-from .identify import main as identify_main
-from .rollout import main as rollout_main
-from .simulate import main as simulate_main
 
-__all__ = ["PHSCLI", "main", "run"]
+if TYPE_CHECKING:
+    from .fit import PHSCLI
+
+__all__ = ["COMMAND_MODULES", "PHSCLI", "main", "run"]
 
 _LIGHTNING = ("fit", "validate", "test", "predict")
-_OWN = {"identify": identify_main, "rollout": rollout_main, "simulate": simulate_main}
-_VERSION = "0.1.0"
+
+#: the subcommands phs-torch runs itself (not through LightningCLI): name -> the module of this package
+#: whose ``main(argv)`` runs it
+COMMAND_MODULES: dict[str, str] = {"identify": "identify", "rollout": "rollout", "simulate": "simulate"}
 
 #: Lightning warnings that say nothing to a phs-torch user: the empty validation loader of a run without
 #: validation trajectories, and a deprecation inside Lightning itself
@@ -69,11 +77,11 @@ def _dispatch(argv: list[str], from_sys_argv: bool) -> Any:
         print(main_help(), end="")
         return None
     if argv[0] == "--version":
-        print(f"phs-torch {_VERSION}")
+        print(f"phs-torch {__version__}")
         return None
     command, rest = argv[0], argv[1:]
-    if command in _OWN:
-        return _OWN[command](rest)
+    if command in COMMAND_MODULES:
+        return importlib.import_module(f".{COMMAND_MODULES[command]}", __package__).main(rest)
     if command not in _LIGHTNING:
         _fail(f"unknown command {command!r}; choose one of {', '.join(COMMANDS)} (phs-torch --help)", 2)
     if any(a in ("-h", "--help") for a in rest):
@@ -86,10 +94,20 @@ def _dispatch(argv: list[str], from_sys_argv: bool) -> Any:
     for message in _QUIET:
         warnings.filterwarnings("ignore", message=message)
     resolved = [command, *resolve_config_arguments(rest)]
+    from .fit import PHSCLI  # Lightning: imported when a Lightning subcommand runs
+
     if from_sys_argv:  # Lightning reads sys.argv itself, and DDP relaunches this command from it
         sys.argv = [sys.argv[0], *resolved]
         return PHSCLI(args=None)
     return PHSCLI(args=resolved)
+
+
+def __getattr__(name: str) -> Any:
+    if name == "PHSCLI":  # imported on first use (it imports Lightning)
+        from .fit import PHSCLI
+
+        return PHSCLI
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def _fail(message: str, code: int) -> None:
