@@ -44,6 +44,7 @@ from ..training import (
 from ..trajectories import read_trajectory_file, trajectory_set
 from .configs import resolve_config_arguments
 from .integration import CheckpointInfo, Integrated, inspect_checkpoint
+from .outputs import claimed_outputs, write_atomically
 
 __all__ = ["IDENTIFY_OPTIONS", "identify_from_config", "inspect_identification", "inspect_model_file", "main",
            "rollout_identification"]
@@ -74,6 +75,7 @@ def build_parser() -> ArgumentParser:
                         help=f"identify()'s keyword arguments, e.g. {{time_kernel: matern72}}: {', '.join(IDENTIFY_OPTIONS)}")
     parser.add_argument("--out", type=str, default="identification.pt", help="the identification file (.pt)")
     parser.add_argument("--summary", type=str | None, default=None, help="the JSON summary (default: --out with .json)")
+    parser.add_argument("--overwrite", type=bool, default=False, help="replace --out and --summary when they exist (default: refuse)")
     parser.add_argument("--num_threads", type=int | None, default=None,
                         help=f"torch CPU threads (default: ${NUM_THREADS_ENV}, else 1 on machines with <= 2 cores)")
     return parser
@@ -100,15 +102,23 @@ def _check_options(options: dict[str, Any]) -> dict[str, Any]:
 
 
 def identify_from_config(structure: dict[str, Any], data: dict[str, Any], options: dict[str, Any] | None = None,
-                         out: str | Path = "identification.pt", summary: str | Path | None = None) -> Identification:
-    """What ``phs-torch identify`` does (see the module doc); returns the identification."""
+                         out: str | Path = "identification.pt", summary: str | Path | None = None,
+                         overwrite: bool = False) -> Identification:
+    """What ``phs-torch identify`` does (see the module doc); returns the identification. ``out`` and ``summary``
+    are refused when they exist unless ``overwrite``, and locked while the command runs
+    (:func:`~phs_torch.cli.outputs.claimed_outputs`)."""
     out = Path(out)
     if out.suffix != ".pt":
         raise ConfigError(f"out: must end in .pt; got {out}")
     summary = out.with_suffix(".json") if summary is None else Path(summary)
     if summary.suffix != ".json":
         raise ConfigError(f"summary: must end in .json; got {summary}")
-    kwargs = _check_options(options or {})
+    with claimed_outputs({"out": out, "summary": summary}, overwrite=overwrite):
+        return _identify(structure, data, _check_options(options or {}), out, summary)
+
+
+def _identify(structure: dict[str, Any], data: dict[str, Any], kwargs: dict[str, Any], out: Path,
+              summary: Path) -> Identification:
     built = build_structure(structure)  # spec errors name their field
     trajs, source = _trajectories(data.get("path"), data.get("source"), dict(data.get("source_options") or {}))
     if trajs.n != built.n:
@@ -138,11 +148,10 @@ def identify_from_config(structure: dict[str, Any], data: dict[str, Any], option
             if isinstance(err, ConfigError) or not any(name in str(err) for name in kwargs):
                 raise
             raise ConfigError(f"options: {err}") from None
-    out.parent.mkdir(parents=True, exist_ok=True)
-    save_identification(ident, out, structure_spec=structure, source=data.get("source") if data.get("path") is None else None)
+    write_atomically(out, lambda tmp: save_identification(
+        ident, tmp, structure_spec=structure, source=data.get("source") if data.get("path") is None else None))
     report = _report(ident, source, time.perf_counter() - began)
-    summary.parent.mkdir(parents=True, exist_ok=True)
-    summary.write_text(json.dumps(report, indent=2) + "\n")
+    write_atomically(summary, lambda tmp: tmp.write_text(json.dumps(report, indent=2) + "\n"))
     for line in _lines(report):
         print(line)
     print(f"[phs_torch] identification written to {out}, summary to {summary}", flush=True)
@@ -177,7 +186,8 @@ def main(argv: list[str] | None = None) -> Identification:
         apply_thread_policy(options["num_threads"])
     except ValueError as err:
         raise ConfigError(str(err)) from None
-    return identify_from_config(options["structure"], options["data"], options["options"], options["out"], options["summary"])
+    return identify_from_config(options["structure"], options["data"], options["options"], options["out"], options["summary"],
+                                overwrite=options["overwrite"])
 
 
 # ------------------------------------------------------------------ rollout of an identification file

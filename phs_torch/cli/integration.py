@@ -35,6 +35,7 @@ from ..models import ExactPHSModel
 from ..plotting import plot_rollout
 from ..structure import build_structure
 from ..systems import MEASURED, KnownCase, get_case
+from .outputs import write_atomically
 
 __all__ = ["CheckpointInfo", "Integrated", "check_output_paths", "check_posterior", "inspect_checkpoint",
            "integrate", "sample_options", "true_trajectory", "write_outputs"]
@@ -230,9 +231,9 @@ def write_outputs(
 ) -> Path:
     """Write ``arrays`` to ``out`` (``.npz``) and, with ``plot``, the PNG of ``plotted`` (the arrays of
     :func:`phs_torch.plotting.plot_rollout`: samples ``(T, S, [B,] n)``) with the truth when known, to
-    ``png``; print both paths. Returns ``out``."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(out, **{k: np.asarray(v) for k, v in arrays.items()})
+    ``png``; print both paths. Returns ``out``. Each file is written under a temporary name and renamed into
+    place (:func:`~phs_torch.cli.outputs.write_atomically`)."""
+    write_atomically(out, lambda tmp: np.savez(tmp, **{k: np.asarray(v) for k, v in arrays.items()}))
     shapes = ", ".join(f"{k} {tuple(np.shape(arrays[k]))}" for k in ("t", "mean", "samples"))
     print(f"[phs_torch] {what} written to {out}: {shapes}", flush=True)
     if plot:
@@ -243,7 +244,8 @@ def write_outputs(
         except ImportError:
             warnings.warn("matplotlib is not installed: no PNG written (pip install 'phs-torch[plot]')", stacklevel=2)
             return out
-        written = plot_rollout(plotted, png, labels=info.labels(), truth=truth, time_label=info.time_label(), title=title)
+        written = write_atomically(png, lambda tmp: plot_rollout(plotted, tmp, labels=info.labels(), truth=truth,
+                                                                time_label=info.time_label(), title=title))
         note = f" (with the true {info.case.name} system)" if truth is not None and info.case is not None else ""
         print(f"[phs_torch] plot written to {written}{note}", flush=True)
     return out

@@ -9,8 +9,9 @@ from jsonargparse import ActionConfigFile, ArgumentParser
 from ..errors import ConfigError
 from ..settings import NUM_THREADS_ENV, apply_thread_policy
 from .integration import check_output_paths
+from .outputs import claimed_outputs
 
-__all__ = ["SHARED_OPTIONS", "build_parser", "parse_command", "take_shared"]
+__all__ = ["SHARED_OPTIONS", "build_parser", "claimed", "parse_command", "take_shared"]
 
 #: (name, type, default, help) of the shared options, in the order the help lists them
 SHARED_OPTIONS: list[tuple[str, Any, Any, str]] = [
@@ -31,6 +32,7 @@ SHARED_OPTIONS: list[tuple[str, Any, Any, str]] = [
     ("out", str, None, "the output .npz file"),
     ("png", str | None, None, "the PNG (default: the output's name with .png)"),
     ("plot", bool, True, "write the PNG"),
+    ("overwrite", bool, False, "replace the output files when they exist (default: refuse)"),
     ("progress", bool, True, "progress bars over simulated time"),
     ("num_threads", int | None, None, f"torch CPU threads (default: ${NUM_THREADS_ENV}, else 1 on machines with <= 2 cores)"),
 ]
@@ -58,9 +60,16 @@ def take_shared(options: dict[str, Any]) -> dict[str, Any]:
     return {name: options.pop(name) for name, *_ in SHARED_OPTIONS if name in options}
 
 
+def claimed(outputs: dict[str, Any]) -> Any:
+    """The ``with`` block holding ``outputs`` (of :func:`parse_command`): ``out`` and, with ``plot``, ``png``
+    (:func:`~phs_torch.cli.outputs.claimed_outputs`)."""
+    return claimed_outputs({"out": outputs["out"], "png": outputs["png"] if outputs["plot"] else None},
+                           overwrite=outputs["overwrite"])
+
+
 def parse_command(parser: ArgumentParser, argv: list[str] | None) -> tuple[dict[str, Any], dict[str, Any]]:
     """Parse ``argv``, apply the thread policy, and split the options into the command function's
-    keyword arguments and the outputs ``{out, png, plot}`` (``out``/``png`` checked paths)."""
+    keyword arguments and the outputs ``{out, png, plot, overwrite}`` (``out``/``png`` checked paths)."""
     options = parser.parse_args(argv).as_dict()
     options.pop("config", None)
     shared = take_shared(options)
@@ -69,5 +78,5 @@ def parse_command(parser: ArgumentParser, argv: list[str] | None) -> tuple[dict[
     except ValueError as err:
         raise ConfigError(str(err)) from None
     out, png = check_output_paths(shared.pop("out"), shared.pop("png"))
-    outputs = {"out": out, "png": png, "plot": shared.pop("plot")}
+    outputs = {"out": out, "png": png, "plot": shared.pop("plot"), "overwrite": shared.pop("overwrite")}
     return {**options, **shared}, outputs

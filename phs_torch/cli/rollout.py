@@ -36,7 +36,7 @@ from ..lightning import load_phs_checkpoint
 from .checks import check_device, check_grid, check_memory, check_sampling, check_solver, check_states
 from .identify import inspect_model_file, rollout_identification
 from .integration import check_posterior, integrate, sample_options, true_trajectory, write_outputs
-from .options import build_parser, parse_command
+from .options import build_parser, claimed, parse_command
 
 __all__ = ["main", "rollout_checkpoint"]
 
@@ -136,6 +136,7 @@ def main(argv: list[str] | None = None) -> Path:
         "rollout.npz",
     )
     options, outputs = parse_command(parser, argv)
-    arrays = rollout_checkpoint(**options)
-    return write_outputs(arrays, arrays, outputs["out"], outputs["png"], plot=outputs["plot"],
-                         info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="rollout")
+    with claimed(outputs):
+        arrays = rollout_checkpoint(**options)
+        return write_outputs(arrays, arrays, outputs["out"], outputs["png"], plot=outputs["plot"],
+                             info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="rollout")

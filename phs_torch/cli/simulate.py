@@ -48,7 +48,7 @@ from .integration import (
     true_trajectory,
     write_outputs,
 )
-from .options import build_parser, parse_command
+from .options import build_parser, claimed, parse_command
 
 __all__ = ["InputFile", "main", "read_input_file", "simulate_checkpoint"]
 
@@ -195,8 +195,9 @@ def main(argv: list[str] | None = None) -> Path:
         "simulation.npz",
     )
     options, outputs = parse_command(parser, argv)
-    arrays = simulate_checkpoint(**options)
-    plotted = {**arrays, "samples": np.moveaxis(arrays["samples"], 0, 1)}
-    return write_outputs(arrays, plotted, outputs["out"], outputs["png"], plot=outputs["plot"],
-                         info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="simulation",
-                         title=f"response to {Path(options['input']).name} from x(0) = {arrays['x0'].tolist()}")
+    with claimed(outputs):
+        arrays = simulate_checkpoint(**options)
+        plotted = {**arrays, "samples": np.moveaxis(arrays["samples"], 0, 1)}
+        return write_outputs(arrays, plotted, outputs["out"], outputs["png"], plot=outputs["plot"],
+                             info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="simulation",
+                             title=f"response to {Path(options['input']).name} from x(0) = {arrays['x0'].tolist()}")
