@@ -34,6 +34,7 @@ import difflib
 import math
 import re
 import warnings
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,7 +43,7 @@ import numpy as np
 
 from .errors import DataFileError
 
-__all__ = ["TrajectorySet", "read_trajectory_file", "trajectory_set", "write_trajectory_file"]
+__all__ = ["TrajectorySet", "read_npz_file", "read_trajectory_file", "trajectory_set", "write_trajectory_file"]
 
 KEYS = ("t", "x", "u", "dx", "dx_var", "trajectory")
 _CSV_COLUMN = re.compile(r"^(x|u|dx|dx_var)(\d+)$")
@@ -123,12 +124,22 @@ def _check_unknown_columns(path: Path, unknown: list[str]) -> None:
                       "trajectory) and are ignored", UserWarning, stacklevel=4)
 
 
-def _read_npz(path: Path) -> dict[str, np.ndarray]:
+def read_npz_file(path: Path, prefix: str = "") -> dict[str, np.ndarray]:
+    """The arrays of the ``.npz`` file ``path`` (numeric arrays only: nothing pickled is loaded), or a
+    :class:`DataFileError` ``"<prefix><path>: ..."`` saying why it cannot be read."""
+    if not zipfile.is_zipfile(path):  # (numpy would try it as a pickle and advise allow_pickle)
+        raise DataFileError(f"{prefix}{path}: not an .npz archive (numpy.savez writes a zip archive; this file is none: "
+                            "a .csv file needs the .csv suffix)")
     try:
         with np.load(path, allow_pickle=False) as f:
             return {k: np.asarray(f[k]) for k in f.files}
-    except (OSError, ValueError) as err:
-        raise DataFileError(f"{path}: cannot be read as an .npz archive ({err})") from err
+    except ValueError as err:
+        if "allow_pickle" in str(err) or "pickle" in str(err):
+            raise DataFileError(f"{prefix}{path}: holds Python objects (an object array), which are never loaded; save "
+                                "numeric arrays") from None
+        raise DataFileError(f"{prefix}{path}: cannot be read as an .npz archive ({err})") from None
+    except (OSError, EOFError, zipfile.BadZipFile) as err:
+        raise DataFileError(f"{prefix}{path}: cannot be read as an .npz archive ({err})") from None
 
 
 def _is_number(text: str) -> bool:
@@ -201,7 +212,7 @@ def read_trajectory_file(path: str | Path) -> dict[str, np.ndarray]:
         raise DataFileError(f"data.path: not a file: {path}")
     suffix = path.suffix.lower()
     if suffix == ".npz":
-        arrays = _read_npz(path)
+        arrays = read_npz_file(path)
         _check_unknown_columns(path, [k for k in arrays if k not in _KNOWN_NAMES])
         return arrays
     if suffix == ".csv":

@@ -153,3 +153,12 @@ def check_psd(R: Tensor, name: str = "R") -> Tensor:
     if float(min_eig) < -STRUCTURE_TOLERANCE * scale:
         raise ValueError(f"`{name}` must be positive semi-definite; its smallest eigenvalue is {float(min_eig):.3g}")
     return R
+
+
+def load_failure_reason(err: BaseException) -> str:
+    """A short reason for a failed ``torch.load(weights_only=True)``, for a message that names the file: never
+    torch's advice to retry with ``weights_only=False`` (that would run whatever code the file holds)."""
+    text = str(err).strip()
+    if "weights_only" in text or "Unsupported global" in text or "GLOBAL" in text or "pickle" in text.lower():
+        return "it holds Python objects other than tensors and plain containers, which are never loaded"
+    return text.splitlines()[0][:200] if text else type(err).__name__

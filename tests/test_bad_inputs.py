@@ -6,8 +6,10 @@ names the argument and says what was expected (never a silent result or a trace 
 
 from __future__ import annotations
 
+import fractions
 import warnings
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -38,7 +40,9 @@ from phs_torch import (
 from phs_torch.compat import Hyp, Model
 from phs_torch.derivatives import estimate_derivatives_matern
 from phs_torch.noise import DenseNoiseGaussianLikelihood
-from phs_torch.training import identify
+from phs_torch.errors import DataFileError
+from phs_torch.training import IdentificationFileError, identify, load_identification, save_identification
+from phs_torch.trajectories import read_trajectory_file
 from phs_torch.dynamics import RecordedInput
 from phs_torch.systems import magnet_oscillator, magnet_training_data
 
@@ -52,6 +56,9 @@ T, X, U = _TRAJ.t, _TRAJ.x, _TRAJ.u
 def magnet(G: Any = ((0.0,), (1.0,))) -> PHSStructure:
     return PHSStructure(2, J=[[0.0, 1.0], [-1.0, 0.0]], R=DiagonalDissipation(2, [0.0, 1.0], [False, True]), G=G)
 
+
+MAGNET_SPEC = {"n": 2, "J": [[0.0, 1.0], [-1.0, 0.0]], "R": {"diagonal": [0.0, 1.0], "learnable": [False, True]},
+               "G": [[0.0], [1.0]]}
 
 _STATE: dict[str, Any] = {}
 
@@ -80,6 +87,18 @@ def unsorted(t: torch.Tensor) -> torch.Tensor:
     out = t.clone()
     out[[3, 4]] = out[[4, 3]]
     return out
+
+
+def nan_dataset() -> torch.utils.data.TensorDataset:
+    """The magnet's rows (x, dx, u, noise) built by hand, one state NaN."""
+    x, *rest = as_dataset(data()).tensors
+    x = x.clone()
+    x[3, 0] = float("nan")
+    return torch.utils.data.TensorDataset(x, *rest)
+
+
+def variational() -> VariationalPHSModel:
+    return VariationalPHSModel(data().x[:8].clone(), magnet())
 
 
 NAN_X = X.clone()
@@ -213,6 +232,17 @@ CASES: list[tuple[str, Callable[[], Any], type[BaseException], str]] = [
     ("fit_exact start", lambda: fit_exact(ExactPHSModel(X, data().dx, magnet(), U), start="random"), ValueError, r"`start` must be 'given' or 'prefit'"),
     ("dense noise not square", lambda: DenseNoiseGaussianLikelihood(torch.zeros(3, 2, dtype=DT)), ValueError, r"`covariance` must be a square matrix"),
     ("dense noise NaN", lambda: DenseNoiseGaussianLikelihood(torch.full((2, 2), float("nan"), dtype=DT)), ValueError, r"`covariance` has NaN/inf"),
+    # hand-built datasets, solver options, compat values, input matrices of another n
+    ("fit_variational NaN dataset", lambda: fit_variational(variational(), nan_dataset(), epochs=1), ValueError,
+     r"`dataset.x` contains 1 NaN/inf value\(s\), the first at index \(3, 0\)"),
+    ("fit_collapsed NaN dataset", lambda: fit_collapsed(variational(), nan_dataset(), max_iter=2), ValueError,
+     r"`dataset.x` contains 1 NaN/inf value\(s\), the first at index \(3, 0\)"),
+    ("rollout rk4 step_size 0", lambda: rollout(lambda t, x: -x, torch.ones(2, dtype=DT), T[:5], method="rk4", options={"step_size": 0}),
+     ValueError, r"`options\['step_size'\]` must be a finite number > 0; got 0"),
+    ("compat sd not a number", lambda: Hyp(sd=["abc", True]), ValueError, r"`sd\[0\]` must be a number; got 'abc'"),
+    ("compat flag a string", lambda: Hyp(l=[[1.0, 1.0], [True, "no"]]), ValueError, r"`l\[1\]\[1\]` must be True or False"),
+    ("G for another n", lambda: PHSStructure(2, G=InputMatrix([[0.0], [1.0], [0.0]], 3)), ValueError,
+     r"`G`: an InputMatrix of 3 rows \(n = 3\) for a structure of n = 2 states"),
 ]
 
 
@@ -242,6 +272,62 @@ def test_true_system_still_rolls_out() -> None:  # the checks do not refuse good
     system = magnet_oscillator()
     out = system.simulate(torch.tensor([1.0, 0.0]), T, u=RecordedInput(T, U, "cubic"))
     assert out.shape == (41, 2) and bool(torch.isfinite(out).all())
+
+
+def test_a_text_file_named_npz_is_refused_without_pickle_advice(tmp_path) -> None:
+    path = tmp_path / "data.npz"
+    path.write_text("t,x0,x1\n0,1,0\n")
+    with pytest.raises(DataFileError, match=r"data\.npz: not an \.npz archive \(numpy\.savez writes a zip archive") as err:
+        read_trajectory_file(path)
+    assert "pickle" not in str(err.value)
+
+
+@pytest.fixture(scope="module")
+def identification_file(tmp_path_factory) -> Path:
+    """A saved identification of the magnet (a short fit: only the file's checks are tested)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ident = identify(T, X, magnet(), U, max_iter=5)
+    return save_identification(ident, tmp_path_factory.mktemp("ident") / "magnet.pt", structure_spec=MAGNET_SPEC)
+
+
+def _tampered(path: Path, out: Path, change: Callable[[dict], None]) -> Path:
+    archive = torch.load(path, weights_only=True)
+    change(archive)
+    torch.save(archive, out)
+    return out
+
+
+def _set_state(key: str, value: float) -> Callable[[dict], None]:
+    return lambda a: a["state_dict"].__setitem__(key, torch.full_like(a["state_dict"][key], value))
+
+
+TAMPERED = [
+    ("unknown kernel", lambda a: a.__setitem__("hamiltonian_kernel", "matern32"),
+     r"its hamiltonian_kernel is 'matern32', none of the kernels the library stores \(se, matern52\)"),
+    ("zero scale", lambda a: a["standardisation"]["D"].__setitem__(0, 0.0), r"its standardisation's D must be finite and > 0"),
+    ("NaN time unit", lambda a: a["standardisation"].__setitem__("T", float("nan")), r"its standardisation's T must be finite and > 0"),
+    ("zero scale in the state_dict", _set_state("transform.D", 0.0), r"its state_dict entry transform\.D differs from its standardisation's D"),
+    ("NaN outputscale", _set_state("covar_module.base_kernel.raw_outputscale", float("nan")),
+     r"its state_dict entry 'covar_module\.base_kernel\.raw_outputscale' has NaN/inf values"),
+    ("extra key", lambda a: a.__setitem__("extra", 1), r"unknown entry \['extra'\]"),
+    ("extra estimate key", lambda a: a["estimate"].__setitem__("extra", 1), r"its estimate must be a dict of t, x, "),
+    ("NaN training state", lambda a: a["payload"]["train_x"].__setitem__((0, 0), float("nan")), r"its training data: `train_x` contains 1 NaN"),
+]
+
+
+@pytest.mark.parametrize("name, change, pattern", TAMPERED, ids=[c[0] for c in TAMPERED])
+def test_a_tampered_identification_file_is_refused_naming_it(identification_file, tmp_path, name, change, pattern) -> None:
+    path = _tampered(identification_file, tmp_path / "tampered.pt", change)
+    with pytest.raises(IdentificationFileError, match=rf"{tmp_path / 'tampered.pt'} is a damaged identification file: {pattern}"):
+        load_identification(path)
+
+
+def test_a_pickle_bearing_archive_gets_no_weights_only_advice(identification_file, tmp_path) -> None:
+    path = _tampered(identification_file, tmp_path / "pickled.pt", lambda a: a.__setitem__("info", fractions.Fraction(1, 3)))
+    with pytest.raises(IdentificationFileError, match="holds Python objects other than tensors") as err:
+        load_identification(path)
+    assert "weights_only" not in str(err.value) and "pickled.pt" in str(err.value)
 
 
 if __name__ == "__main__":  # the table of cases and messages

@@ -158,7 +158,7 @@ CASES = [
      "PHS_TORCH_NUM_THREADS: must be a positive int"),
     # simulate
     ("simulate input missing", [*SIM, "--input", "nothing.npz"], "input: file not found: nothing.npz"),
-    ("simulate input not npz", [*SIM, "--input", "{in_text}"], "is not an .npz file"),
+    ("simulate input not npz", [*SIM, "--input", "{in_text}"], "not an .npz archive"),
     ("simulate object array", [*SIM, "--input", "{in_object}"], "holds Python objects (an object array), which are never loaded"),
     ("simulate no t", [*SIM, "--input", "{in_no_t}"], "missing key `t` (the sample times); found ['time', 'u']"),
     ("simulate no u", [*SIM, "--input", "{in_no_u}"], "missing key `u` (the input samples, (T, 1))"),

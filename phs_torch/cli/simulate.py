@@ -28,7 +28,6 @@ A PNG as ``rollout`` writes it goes next to it.
 
 from __future__ import annotations
 
-import zipfile
 from pathlib import Path
 from typing import Any, Literal
 
@@ -39,6 +38,7 @@ from ..dynamics import INTERPOLATIONS, RecordedInput
 from ..errors import ConfigError
 from ..lightning import load_phs_checkpoint
 from .checks import check_device, check_memory, check_sampling, check_solver, check_states
+from ..trajectories import read_npz_file
 from .identify import inspect_model_file, rollout_identification
 from .integration import (
     CheckpointInfo,
@@ -68,18 +68,7 @@ def read_input_file(path: str, info: CheckpointInfo) -> InputFile:
     file = Path(path)
     if not file.is_file():
         raise ConfigError(f"input: file not found: {path}")
-    if not zipfile.is_zipfile(file):
-        raise ConfigError(f"input: {path} is not an .npz file (numpy.savez writes a zip archive; this is none)")
-    try:
-        with np.load(file, allow_pickle=False) as data:
-            arrays = {key: np.asarray(data[key]) for key in data.files}
-    except ValueError as err:
-        if "allow_pickle" not in str(err):
-            raise ConfigError(f"input: {path} is not a readable .npz file ({err})") from None
-        raise ConfigError(f"input: {path} holds Python objects (an object array), which are never loaded; "
-                          "save numeric arrays t and u") from None
-    except (OSError, EOFError, zipfile.BadZipFile) as err:
-        raise ConfigError(f"input: {path} is not a readable .npz file ({err})") from None
+    arrays = read_npz_file(file, "input: ")
     where = f"input {path}"
     if "t" not in arrays:
         raise ConfigError(f"{where}: missing key `t` (the sample times); found {sorted(arrays)}")

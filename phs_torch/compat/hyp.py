@@ -13,14 +13,27 @@ from ..structure import DiagonalDissipation, PHSStructure, SkewSymmetricMatrix
 __all__ = ["Hyp"]
 
 
+def _number(value: Any, name: str) -> float:
+    """``value`` as a float if it is a real number (not a bool or a string), else a ValueError naming ``name``."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"`{name}` must be a number; got {value!r}")
+    return float(value)
+
+
+def _flag(value: Any, name: str) -> bool:
+    """``value`` if it is a bool (or 0/1), else a ValueError naming ``name``: ``bool('no')`` would be True."""
+    if isinstance(value, (bool, np.bool_)) or (isinstance(value, (int, np.integer)) and value in (0, 1)):
+        return bool(value)
+    raise ValueError(f"`{name}` must be True or False (learnable or fixed); got {value!r}")
+
+
 def _value_flag(entry: Any, name: str) -> tuple[float, bool]:
-    if not (isinstance(entry, Sequence) and len(entry) == 2):
+    if not (isinstance(entry, Sequence) and not isinstance(entry, str) and len(entry) == 2):
         raise ValueError(f"`{name}` must be [value, learnable]; got {entry!r}")
-    value, flag = entry
-    value = float(value)
+    value, flag = _number(entry[0], f"{name}[0]"), _flag(entry[1], f"{name}[1]")
     if not np.isfinite(value):
         raise ValueError(f"`{name}` value must be finite; got {value}")
-    return value, bool(flag)
+    return value, flag
 
 
 class Hyp:
@@ -76,18 +89,18 @@ class Hyp:
     def set_L(self, l: Sequence[Sequence[Any]]) -> None:  # noqa: E741
         if not (isinstance(l, Sequence) and len(l) == 2 and len(l[0]) == len(l[1]) and len(l[0]) > 0):
             raise ValueError(f"`l` must be [[l_1..l_n], [learn_1..learn_n]] with n entries each; got {l!r}")
-        values = [float(v) for v in l[0]]
+        values = [_number(v, f"l[0][{i}]") for i, v in enumerate(l[0])]
         if not all(np.isfinite(v) and v > 0 for v in values):
             raise ValueError(f"`l` lengthscales must be finite and > 0; got {values}")
-        self.l_ = [values, [bool(f) for f in l[1]]]
+        self.l_ = [values, [_flag(f, f"l[1][{i}]") for i, f in enumerate(l[1])]]
 
     def set_JRvec(self, JR: Sequence[Sequence[Any]]) -> None:
         if not (isinstance(JR, Sequence) and len(JR) == 2 and len(JR[0]) == len(JR[1])):
             raise ValueError(f"`JR` must be [[values], [learnable]] of equal lengths; got {JR!r}")
-        values = [float(v) for v in JR[0]]
+        values = [_number(v, f"JR[0][{i}]") for i, v in enumerate(JR[0])]
         if not all(np.isfinite(v) for v in values):
             raise ValueError(f"`JR` values must be finite; got {values}")
-        self.JR_vec_ = [values, [bool(f) for f in JR[1]]]
+        self.JR_vec_ = [values, [_flag(f, f"JR[1][{i}]") for i, f in enumerate(JR[1])]]
 
     @property
     def n(self) -> int:

@@ -69,6 +69,8 @@ def rollout(
     check_positive(atol, "atol")
     if options is not None and not isinstance(options, dict):
         raise TypeError(f"`options` must be a dict of torchdiffeq solver options or None; got {type(options).__name__}")
+    if options is not None and options.get("step_size") is not None:  # (torchdiffeq: "unsupported range" for 0)
+        check_positive(options["step_size"], "options['step_size']")
     x0 = as_tensor(x0, "x0")
     if x0.dim() == 0:
         raise ValueError("`x0` must have shape (..., n); got a scalar")

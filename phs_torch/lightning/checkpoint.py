@@ -18,6 +18,7 @@ from typing import Any
 import torch
 
 from ..errors import CheckpointNotFoundError, ConfigError
+from ..validation import load_failure_reason
 from .base import CHECKPOINT_FORMAT, CHECKPOINT_KEY, PHSLightningModule
 from .exact import ExactPHSLightningModule
 from .variational import VariationalPHSLightningModule
@@ -47,15 +48,6 @@ def register_checkpoint_class(cls: type[PHSLightningModule]) -> type[PHSLightnin
     return cls
 
 
-def _reason(err: BaseException) -> str:
-    """A short reason for a failed read; never torch's advice to load with ``weights_only=False``
-    (that would run whatever code the file holds)."""
-    text = str(err).strip()
-    if "weights_only" in text or "Unsupported global" in text or "GLOBAL" in text or "pickle" in text.lower():
-        return "it holds Python objects other than tensors and plain containers, which are never loaded"
-    return text.splitlines()[0][:200] if text else type(err).__name__
-
-
 def read_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict[str, Any]:
     """The checkpoint dict at ``path`` (tensors and plain containers only), or a :class:`CheckpointError`
     that says the file is not a phs_torch checkpoint or is damaged."""
@@ -75,7 +67,7 @@ def read_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict[str, An
     try:
         checkpoint = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # noqa: BLE001 - whatever torch.load fails with, the file is unusable
-        raise CheckpointError(f"ckpt_path: {path} is not a phs_torch checkpoint or is damaged ({_reason(err)})") from None
+        raise CheckpointError(f"ckpt_path: {path} is not a phs_torch checkpoint or is damaged ({load_failure_reason(err)})") from None
     if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get(CHECKPOINT_KEY), dict):
         raise CheckpointError(f"ckpt_path: {path} is not a phs_torch checkpoint (no `{CHECKPOINT_KEY}` entry)")
     payload = checkpoint[CHECKPOINT_KEY]
@@ -131,7 +123,7 @@ def load_phs_checkpoint(path: str | Path, map_location: Any = "cpu", **kwargs: A
         raise
     except (RuntimeError, KeyError, ValueError, TypeError, AttributeError) as err:
         raise CheckpointError(f"ckpt_path: {path} is damaged: its content does not rebuild a {cls.__name__} "
-                              f"({_reason(err)})") from None
+                              f"({load_failure_reason(err)})") from None
     module.double()  # Lightning may build modules in the default dtype: the library works in float64
     module.eval()
     return module

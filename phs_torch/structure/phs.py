@@ -78,6 +78,9 @@ class PHSStructure(gpytorch.Module):
         self.J = _as_module(J, "J", n, dtype)
         self.R = _as_module(R, "R", n, dtype)
         self.G = None if G is None else (G if isinstance(G, InputMatrix) else InputMatrix(G, n, dtype=dtype))
+        if self.G is not None and self.G.n != self.n:
+            raise ValueError(f"`G`: an InputMatrix of {self.G.n} rows (n = {self.G.n}) for a structure of n = {self.n} "
+                             f"states; build it as InputMatrix(G, {self.n}) with an ({self.n}, m) G")
         if constant is None:
             constant = isinstance(self.J, self._CONSTANT_TYPES) and isinstance(self.R, self._CONSTANT_TYPES)
         self.is_constant = bool(constant)

@@ -8,6 +8,7 @@ from torch import Tensor
 from torch.utils.data import TensorDataset
 
 from ..data import PHSData, as_dataset
+from ..validation import check_finite
 
 __all__ = ["as_training_dataset", "dataset_tensors"]
 
@@ -35,4 +36,6 @@ def dataset_tensors(dataset: Any, n: int) -> tuple[Tensor, Tensor, Tensor, Tenso
             raise ValueError(f"the dataset's `{name}` must have shape ({N}, {n}); got {tuple(value.shape)}")
     if u.dim() != 2 or u.shape[0] != N:
         raise ValueError(f"the dataset's `u` must have shape ({N}, m); got {tuple(u.shape)}")
+    for name, value in (("x", x), ("dx", dx), ("u", u), ("noise", noise)):  # before any Cholesky meets them
+        check_finite(value, f"dataset.{name}")
     return x, dx, u, noise

@@ -17,10 +17,11 @@ Predictions of the loaded identification equal the saved one's bit for bit (``te
 
 from __future__ import annotations
 
+import math
 import zipfile
 from dataclasses import fields
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
 import torch
@@ -28,11 +29,12 @@ from torch import Tensor
 
 from ..derivatives import DerivativeEstimate
 from ..errors import ConfigError
-from ..kernels.closed_form import radial_kind
+from ..kernels.closed_form import RadialKind, radial_kind
 from ..models import ExactPHSModel
 from ..noise import DenseNoiseGaussianLikelihood
 from ..structure import PHSStructure, Standardisation, StandardisedStructure, build_structure
 from .identification import Identification
+from ..validation import load_failure_reason
 from .recipe import hamiltonian_base_kernel
 
 __all__ = ["IDENTIFICATION_FORMAT", "IdentificationFileError", "load_identification", "read_identification_file",
@@ -58,6 +60,10 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
     if not isinstance(ident, Identification):
         raise TypeError(f"`ident` must be an Identification (from phs_torch.training.identify); got {type(ident).__name__}")
     model = ident.model
+    kernel = radial_kind(model.covar_module.base_kernel)
+    if kernel not in get_args(RadialKind):
+        raise ValueError(f"`ident`: its prior on H ({type(model.covar_module.base_kernel).__name__}) is none of the kernels "
+                         f"an identification file stores ({', '.join(get_args(RadialKind))})")
     if structure_spec is not None:
         structure_spec = _plain(structure_spec, lists=True)
         _check_spec(structure_spec, model.structure.original)
@@ -68,7 +74,7 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
         "format": IDENTIFICATION_FORMAT,
         "payload": payload,
         "state_dict": state,
-        "hamiltonian_kernel": radial_kind(model.covar_module.base_kernel),
+        "hamiltonian_kernel": kernel,
         "standardisation": {"mu": ident.standardisation.mu.cpu(), "D": ident.standardisation.D.cpu(),
                             "T": float(ident.standardisation.T), "c": float(ident.standardisation.c)},
         "estimate": {f.name: _cpu(getattr(ident.estimate, f.name)) for f in fields(DerivativeEstimate)},
@@ -86,6 +92,57 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
 
 _KEYS = ("payload", "state_dict", "hamiltonian_kernel", "standardisation", "estimate",
          "structure_spec", "structure", "warnings", "seconds", "info")
+#: the entries of an archive's dicts, as save_identification writes them
+_OPTIONAL_KEYS = ("format", "source")
+_STANDARDISATION_KEYS = ("mu", "D", "T", "c")
+_STRUCTURE_KEYS = ("n", "m", "constant", "prefix")
+
+
+def _check_archive(archive: dict[str, Any], path: Path) -> None:
+    """Every entry of the archive as :func:`save_identification` writes it: no unknown key, the kernel one the
+    library has, the sizes integers, the scales finite and positive (an IdentificationFileError naming the file)."""
+    def damaged(what: str) -> IdentificationFileError:
+        return IdentificationFileError(f"{path} is a damaged identification file: {what}")
+
+    missing = [k for k in _KEYS if k not in archive]
+    if missing:
+        raise damaged(f"it lacks {missing}")
+    unknown = sorted(str(k) for k in archive if k not in _KEYS and k not in _OPTIONAL_KEYS)
+    if unknown:
+        raise damaged(f"unknown entr{'y' if len(unknown) == 1 else 'ies'} {unknown} (save_identification writes "
+                      f"{', '.join(_OPTIONAL_KEYS + _KEYS)})")
+    kernels = get_args(RadialKind)
+    if archive["hamiltonian_kernel"] not in kernels:
+        raise damaged(f"its hamiltonian_kernel is {archive['hamiltonian_kernel']!r}, none of the kernels the library "
+                      f"stores ({', '.join(kernels)})")
+    for entry, keys in (("standardisation", _STANDARDISATION_KEYS), ("structure", _STRUCTURE_KEYS),
+                        ("estimate", tuple(f.name for f in fields(DerivativeEstimate)))):
+        value = archive[entry]
+        if not isinstance(value, dict) or set(value) - set(keys) or (entry != "estimate" and set(keys) - set(value)):
+            found = sorted(value) if isinstance(value, dict) else type(value).__name__
+            raise damaged(f"its {entry} must be a dict of {', '.join(keys)}; found {found}")
+    saved = archive["structure"]
+    for key in ("n", "m"):
+        if type(saved[key]) is not int or saved[key] < (1 if key == "n" else 0):
+            raise damaged(f"its structure's {key} must be an integer >= {1 if key == 'n' else 0}; found {saved[key]!r}")
+    stz = archive["standardisation"]
+    for key in _STANDARDISATION_KEYS:
+        value = torch.as_tensor(stz[key]) if isinstance(stz[key], (Tensor, int, float)) else None
+        ok = value is not None and value.is_floating_point() or isinstance(stz[key], int)
+        if not ok or not bool(torch.isfinite(value).all()) or (key != "mu" and not bool((value > 0).all())):
+            raise damaged(f"its standardisation's {key} must be {'finite' if key == 'mu' else 'finite and > 0'}; "
+                          f"found {stz[key]!r}")
+    if not isinstance(archive["seconds"], (int, float)) or not math.isfinite(archive["seconds"]):
+        raise damaged(f"its seconds must be a number; found {archive['seconds']!r}")
+    if not isinstance(archive["warnings"], list) or not all(isinstance(w, str) for w in archive["warnings"]):
+        raise damaged("its warnings must be a list of strings")
+    if not isinstance(archive["payload"], dict) or not isinstance(archive["state_dict"], dict):
+        raise damaged("its payload and state_dict must be dicts")
+    for key, value in archive["state_dict"].items():  # (constraint bounds may be infinite)
+        if not isinstance(value, Tensor):
+            raise damaged(f"its state_dict entry {key!r} is no tensor")
+        if value.is_floating_point() and not key.endswith("_bound") and not bool(torch.isfinite(value).all()):
+            raise damaged(f"its state_dict entry {key!r} has NaN/inf values")
 
 
 def read_identification_file(path: str | Path, *, mmap: bool = False) -> dict[str, Any]:
@@ -99,15 +156,13 @@ def read_identification_file(path: str | Path, *, mmap: bool = False) -> dict[st
     try:
         archive = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except Exception as err:  # noqa: BLE001  (a damaged archive, or objects weights_only refuses: say which file)
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise IdentificationFileError(f"{path} is not an identification file, or a damaged one: {first}") from None
+        raise IdentificationFileError(f"{path} is not an identification file, or a damaged one: "
+                                      f"{load_failure_reason(err)}") from None
     if not isinstance(archive, dict) or archive.get("format") != IDENTIFICATION_FORMAT:
         found = archive.get("format") if isinstance(archive, dict) else type(archive).__name__
         raise IdentificationFileError(f"{path} is not an identification file of format {IDENTIFICATION_FORMAT!r} "
                                       f"(found {found!r}; a Lightning checkpoint is read by load_phs_checkpoint)")
-    missing = [k for k in _KEYS if k not in archive]
-    if missing:
-        raise IdentificationFileError(f"{path} is a damaged identification file: it lacks {missing}")
+    _check_archive(archive, path)
     return archive
 
 
@@ -141,7 +196,10 @@ def load_identification(path: str | Path, structure: PHSStructure | None = None,
             f"`structure`: n = {structure.n}, m = {structure.m}, constant = {structure.is_constant}; the identification "
             f"in {path} has n = {saved['n']}, m = {saved['m']}, constant = {saved['constant']}")
     stz = archive["standardisation"]
-    st = Standardisation(stz["mu"], stz["D"], stz["T"], stz["c"])
+    try:
+        st = Standardisation(stz["mu"], stz["D"], stz["T"], stz["c"])
+    except ValueError as err:
+        raise IdentificationFileError(f"{path} is a damaged identification file: {err}") from None
     state = dict(archive["state_dict"])
     prefix = saved["prefix"] + "."
     own = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
@@ -155,13 +213,25 @@ def load_identification(path: str | Path, structure: PHSStructure | None = None,
         raise IdentificationFileError(f"{path} is a damaged identification file: its noise covariance: {err}") from None
     n = saved["n"]
     base = hamiltonian_base_kernel(archive["hamiltonian_kernel"], n, stz["mu"])
-    model = ExactPHSModel.from_payload(archive["payload"], StandardisedStructure(structure, st), likelihood=likelihood,
-                                       base_kernel=base)
+    try:
+        model = ExactPHSModel.from_payload(archive["payload"], StandardisedStructure(structure, st),
+                                           likelihood=likelihood, base_kernel=base)
+    except (KeyError, TypeError, ValueError) as err:
+        raise IdentificationFileError(f"{path} is a damaged identification file: its training data: {err}") from None
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as err:
         raise IdentificationFileError(f"`structure` does not have the form of the identified one in {path}: {err}") from None
-    estimate = DerivativeEstimate(**archive["estimate"])
+    for name, module in model.named_modules(remove_duplicate=False):  # each copy in the state_dict: the file's one
+        for key in _STANDARDISATION_KEYS if isinstance(module, Standardisation) else ():
+            stored = state.get(f"{name}.{key}")
+            if stored is None or not torch.equal(stored, torch.as_tensor(stz[key], dtype=stored.dtype)):
+                raise IdentificationFileError(f"{path} is a damaged identification file: its state_dict entry "
+                                              f"{name}.{key} differs from its standardisation's {key}")
+    try:
+        estimate = DerivativeEstimate(**archive["estimate"])
+    except (TypeError, ValueError) as err:
+        raise IdentificationFileError(f"{path} is a damaged identification file: its derivative estimate: {err}") from None
     ident = Identification(model.eval(), structure, st, estimate, list(archive["warnings"]), archive["seconds"],
                            dict(archive["info"]))
     if device is not None and device.type != "cpu":
