@@ -274,6 +274,25 @@ def test_true_system_still_rolls_out() -> None:  # the checks do not refuse good
     assert out.shape == (41, 2) and bool(torch.isfinite(out).all())
 
 
+def _silent_gain() -> PHSStructure:
+    return magnet(InputMatrix([[0.0], [1.0]], 2, learnable=[[False], [True]]))
+
+
+def test_a_learnable_gain_without_input_is_flagged_where_the_fits_start() -> None:
+    pattern = r"learnable input gain G\[2,1\] = 1: its input \(column 0 of u\) is 0 in every sample, so the data cannot identify it"
+    zero = torch.zeros_like(U)
+    with pytest.warns(UserWarning, match=pattern):
+        fit_exact(ExactPHSModel(X, data().dx, _silent_gain(), zero), max_iter=2)
+    x, dx, _, noise = as_dataset(data()).tensors
+    with pytest.warns(UserWarning, match=pattern):
+        fit_collapsed(VariationalPHSModel(X[:8].clone(), _silent_gain()), torch.utils.data.TensorDataset(x, dx, zero, noise),
+                      max_iter=2)
+    with warnings.catch_warnings():  # an excited input: no such warning
+        warnings.simplefilter("error", UserWarning)
+        warnings.filterwarnings("ignore", message="(?!learnable input gain)")
+        fit_exact(ExactPHSModel(X, data().dx, _silent_gain(), U), max_iter=2)
+
+
 def test_a_text_file_named_npz_is_refused_without_pickle_advice(tmp_path) -> None:
     path = tmp_path / "data.npz"
     path.write_text("t,x0,x1\n0,1,0\n")

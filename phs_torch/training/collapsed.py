@@ -40,7 +40,7 @@ from .lbfgs import lbfgs
 from .multistart import best_of_starts
 from .optimizers import split_variational_parameters
 from .datasets import dataset_tensors
-from .results import FitResult, restore_best_point, warn_if_unmoved
+from .results import FitResult, restore_best_point, warn_if_unmoved, warn_unexcited_gains
 from .whitened import whitened_statistics
 
 __all__ = ["collapsed_bound", "collapsed_warm_start", "fit_collapsed", "set_optimal_variational_distribution",
@@ -187,6 +187,7 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset | PHSData, 
         return best_of_starts(model, starts, lambda m: fit_collapsed(m, dataset, max_iter=max_iter,
                                                                      tolerance=tolerance, chunk=chunk))
     x, dx, u, noise = dataset_tensors(dataset, model.n)
+    warn_unexcited_gains(model.structure, u)
     _, params = split_variational_parameters(model)
     ids = None
     if regression_noise is not None:  # its learned part replaces the likelihood's noise

@@ -30,7 +30,7 @@ from .lbfgs import lbfgs
 from .marginal import negative_log_marginal
 from .multistart import best_of_starts
 from .prefit import prefit_start
-from .results import FitResult, restore_best_point, warn_if_unmoved
+from .results import FitResult, restore_best_point, warn_if_unmoved, warn_unexcited_gains
 
 __all__ = ["exact_mll_loss", "fit_exact", "marginal_closure"]
 
@@ -126,6 +126,7 @@ def fit_exact(
         check_positive(lr, "lr")
     if start not in ("given", "prefit"):
         raise ValueError(f"`start` must be 'given' or 'prefit'; got {start!r}")
+    warn_unexcited_gains(model.structure, model.train_u)
     if start == "prefit":
         prefit_start(model)
     if starts:

@@ -8,7 +8,35 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-__all__ = ["FitResult", "VariationalFitResult", "restore_best_point", "warn_if_unmoved"]
+__all__ = ["FitResult", "VariationalFitResult", "restore_best_point", "unexcited_gain_messages", "warn_if_unmoved",
+           "warn_unexcited_gains"]
+
+
+def unexcited_gain_messages(structure: torch.nn.Module, u: Tensor | None) -> list[str]:
+    r"""One message for each learnable entry :math:`G_{ij}` of a constant input matrix whose input :math:`u_j` is
+    0 in every sample of ``u (N, m)``: the targets :math:`\dot x - G u` do not depend on it, so the data cannot
+    identify it and a fit leaves it at its start value. ``structure``: a PHSStructure or a wrapper of one
+    (``.original``)."""
+    G = getattr(getattr(structure, "original", structure), "G", None)
+    entries = getattr(G, "entries", None)
+    if entries is None or u is None or u.dim() != 2 or u.shape[1] != G.m:
+        return []
+    silent = (u == 0).all(0).tolist()  # (m,)
+    mask = entries.learnable_mask.reshape(G.n, G.m)
+    values = G.matrix().detach()
+    return [f"learnable input gain G[{i + 1},{j + 1}] = {float(values[i, j]):.4g}: its input (column {j} of u) is 0 in every "
+            "sample, so "
+            "the data cannot identify it and the fit leaves it at its start value (record data with that input "
+            "excited, or fix the entry)"
+            for i in range(G.n) for j in range(G.m) if silent[j] and bool(mask[i, j])]
+
+
+def warn_unexcited_gains(structure: torch.nn.Module, u: Tensor | None, stacklevel: int = 3) -> list[str]:
+    """Issue a UserWarning for each of :func:`unexcited_gain_messages` (where a fit starts); returns them."""
+    messages = unexcited_gain_messages(structure, u)
+    for message in messages:
+        warnings.warn(message, UserWarning, stacklevel=stacklevel)
+    return messages
 
 
 def warn_if_unmoved(losses: list[float], name: str) -> None:
