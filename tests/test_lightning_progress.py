@@ -1,4 +1,4 @@
-"""Progress: the exact fit shows a bar over its L-BFGS loss evaluations with the loss (only when the
+"""Progress: the exact fit shows a bar over its L-BFGS iterations (to max_iter) with the loss and evaluations (only when the
 Trainer's progress bar is on); the rollout bar follows the solver's time and changes no number."""
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ MAGNET = {"n": 2, "J": [[0, 1], [-1, 0]], "R": {"diagonal": [0, 1.0], "learnable
 
 
 @pytest.mark.parametrize("enabled", [True, False])
-def test_lbfgs_bar_counts_the_evaluations(tmp_path, capsys, enabled):
+def test_lbfgs_bar_counts_the_iterations(tmp_path, capsys, enabled):
     module = ExactPHSLightningModule(MAGNET, max_iter=15)
     trainer = pl.Trainer(precision="64-true", accelerator="cpu", devices=1, max_epochs=1, logger=False,
                          enable_progress_bar=enabled, enable_model_summary=False, enable_checkpointing=False,
@@ -33,9 +33,12 @@ def test_lbfgs_bar_counts_the_evaluations(tmp_path, capsys, enabled):
     if not enabled:
         assert "L-BFGS" not in out
         return
-    final = re.findall(r"L-BFGS step 1: 100%\|[^|]*\| (\d+)/(\d+) \[[^]]*loss=([-\d.e]+)\]", out)
+    # the bar counts L-BFGS iterations up to max_iter (15), the evaluations (line search included) beside
+    assert re.search(r"L-BFGS step 1: +0%\|[^|]*\| 0/15 ", out)
+    final = re.findall(r"L-BFGS step 1: 100%\|[^|]*\| (\d+)/(\d+) \[[^]]*loss=([-\d.e]+), evaluations=(\d+)\]", out)
     assert module.first_fit_evaluations > 3  # the one recipe's first fit (on a thinned subset) is not the step's
-    assert final and final[-1][0] == final[-1][1] == str(module.evaluations - module.first_fit_evaluations)
+    assert final and final[-1][0] == final[-1][1] == str(module.iterations)
+    assert final[-1][3] == str(module.evaluations - module.first_fit_evaluations)
     assert float(final[-1][2]) == pytest.approx(module.final_loss, rel=1e-5)
 
 

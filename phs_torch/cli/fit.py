@@ -17,6 +17,7 @@ On top of Lightning's CLI (float64, seed 0, the model chosen by ``model.class_pa
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import warnings
@@ -55,7 +56,13 @@ TRAINER_DEFAULTS: dict[str, Any] = {
     "precision": "64-true",
     "logger": {"class_path": _RUN_LOGGER, "init_args": {"save_dir": "lightning_logs"}},
     "log_every_n_steps": 1,
+    "enable_model_summary": False,  # a table of one module; the fit summary after training says what was learned
 }
+
+#: Lightning's loggers of start-up lines that say nothing to a phs-torch user (the seed, "GPU available: False",
+#: tips about other packages): shown from WARNING up. ``--trainer.enable_model_summary true`` brings the model table back.
+_QUIET_LOGGERS = ("lightning.pytorch.utilities.rank_zero", "lightning.fabric.utilities.seed",
+                  "lightning.fabric.utilities.rank_zero")
 
 
 def _safe(text: str) -> str:
@@ -84,6 +91,8 @@ class PHSCLI(LightningCLI):
     """LightningCLI with phs_torch's defaults and run folders (see the module docstring)."""
 
     def __init__(self, args: list[str] | None = None, run: bool = True, **kwargs: Any) -> None:
+        for name in _QUIET_LOGGERS:
+            logging.getLogger(name).setLevel(logging.WARNING)
         self.run_dir: Path | None = None
         self.run_name: str | None = None
         kwargs.setdefault("subclass_mode_model", True)
@@ -168,6 +177,10 @@ class PHSCLI(LightningCLI):
             cfg.checkpoint.filename = self.run_name
         if resume_step is not None:  # keep the interrupted run's config.yaml
             self.save_config_kwargs = {**self.save_config_kwargs, "config_filename": f"config_resumed_step{resume_step}.yaml"}
+        if self.subcommand == "fit" and self.run_dir is not None and is_rank_zero_process():  # the first line, at once
+            data = cfg.data.get("path") or f"data.source={cfg.data.get('source')}"
+            print(f"[phs_torch] fit: {data} -> run folder {_shown(self.run_dir)} (reading the data, estimating the "
+                  "derivatives)", flush=True)
 
     @staticmethod
     def _log_root(cfg: Namespace) -> Path:

@@ -215,15 +215,16 @@ class ExactPHSLightningModule(PHSLightningModule):
         optimizer = self.optimizers()
         lbfgs_state = optimizer.optimizer
         max_eval = lbfgs_state.defaults["max_eval"]
-        bar = EvaluationBar(max_eval, f"L-BFGS step {self.current_epoch + 1}", enabled=self._progress_enabled())
+        state = lbfgs_state.state[lbfgs_state.param_groups[0]["params"][0]]
+        before = int(state.get("n_iter", 0))  # torch's L-BFGS counts iterations over all its steps
+        bar = EvaluationBar(self.hparams.max_iter, f"L-BFGS step {self.current_epoch + 1}", enabled=self._progress_enabled(),
+                            iterations=lambda: int(state.get("n_iter", 0)) - before)
 
         def record(loss: Tensor) -> None:
             self.evaluations += 1
             bar.update(float(loss.detach()))
 
         closure = marginal_closure(model, optimizer.zero_grad, self.manual_backward, exact_mll_loss, record)
-        state = lbfgs_state.state[lbfgs_state.param_groups[0]["params"][0]]
-        before = int(state.get("n_iter", 0))  # torch's L-BFGS counts iterations over all its steps
         try:
             loss = optimizer.step(closure=closure)
         finally:

@@ -20,26 +20,36 @@ __all__ = ["EvaluationBar", "TimeBar"]
 
 
 class EvaluationBar:
-    """A bar over the loss evaluations of an optimizer step: ``update(loss)`` after each one.
+    """A bar over an optimizer step: ``update(loss)`` after each loss evaluation.
 
     Args:
-        total: the most evaluations the step may take (L-BFGS: ``max_eval``); when the step ends
-            earlier, :meth:`close` shows the count reached as complete.
+        total: the bar's end: the most evaluations the step may take (L-BFGS: ``max_eval``), or with
+            ``iterations`` the most iterations (``max_iter``); when the step ends earlier, :meth:`close`
+            shows the count reached as complete.
         desc: the bar's title.
         enabled: False gives a bar that draws nothing (``trainer.enable_progress_bar: false``).
+        iterations: the optimizer's iterations so far in this step (L-BFGS evaluates the loss more often
+            than it iterates: its line search); the bar then counts them, and shows the evaluations beside.
     """
 
-    def __init__(self, total: int, desc: str = "L-BFGS", enabled: bool = True) -> None:
+    def __init__(self, total: int, desc: str = "L-BFGS", enabled: bool = True,
+                 iterations: Callable[[], int] | None = None) -> None:
         self.evaluations = 0
         self.last_loss: float | None = None
-        self._bar = Tqdm(total=total, desc=desc, unit="eval", disable=not enabled, leave=True, dynamic_ncols=True,
-                         file=sys.stdout, smoothing=0)
+        self._iterations = iterations
+        self._bar = Tqdm(total=total, desc=desc, unit="it" if iterations else "eval", disable=not enabled, leave=True,
+                         dynamic_ncols=True, file=sys.stdout, smoothing=0)
 
     def update(self, loss: float) -> None:
         self.evaluations += 1
         self.last_loss = float(loss)
-        self._bar.set_postfix({"loss": f"{self.last_loss:.6g}"}, refresh=False)
-        self._bar.update(1)
+        postfix = {"loss": f"{self.last_loss:.6g}"}
+        if self._iterations is None:
+            self._bar.set_postfix(postfix, refresh=False)
+            self._bar.update(1)
+            return
+        self._bar.set_postfix({**postfix, "evaluations": self.evaluations}, refresh=False)
+        self._bar.update(max(0, min(int(self._iterations()), self._bar.total) - self._bar.n))
 
     def close(self) -> None:
         self._bar.total = max(self._bar.n, 1)
