@@ -74,9 +74,9 @@ def test_simulate_a_model_without_input(tmp_path, monkeypatch):
              "--data.path", "free.npz", "--run_name", "free", "--trainer.enable_progress_bar", "false"])
     ckpt = tmp_path / "lightning_logs" / "free" / "version_0" / "checkpoints" / "free.ckpt"
     np.savez(tmp_path / "t.npz", t=T)
-    run_cli(["simulate", "--ckpt_path", str(ckpt), "--input", "t.npz", "--x0", "[1, 0]", "--out", "free.npz",
+    run_cli(["simulate", "--ckpt_path", str(ckpt), "--input", "t.npz", "--x0", "[1, 0]", "--out", "response.npz",
              "--plot", "false", "--progress", "false"])
-    out = np.load(tmp_path / "free.npz")
+    out = np.load(tmp_path / "response.npz")
     module = load_phs_checkpoint(ckpt)
     np.testing.assert_array_equal(out["mean"], module.rollout(torch.tensor([1.0, 0.0], dtype=torch.float64),
                                                               torch.as_tensor(T)).numpy())
