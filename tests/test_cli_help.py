@@ -28,9 +28,9 @@ def _help(args, capsys) -> str:
 def test_main_help_lists_every_subcommand(capsys):
     text = _help(["--help"], capsys)
     assert _help([], capsys) == text
-    for name in ("fit", "validate", "test", "predict", "identify", "rollout", "simulate"):
+    for name in ("fit", "validate", "test", "predict", "identify", "rollout", "simulate", "compose"):
         assert re.search(rf"^  {name} +\S", text, re.M), name
-    assert list(COMMANDS) == ["fit", "validate", "test", "predict", "identify", "rollout", "simulate"]
+    assert list(COMMANDS) == ["fit", "validate", "test", "predict", "identify", "rollout", "simulate", "compose"]
 
 
 def test_identify_help_names_every_identify_option(capsys):
