@@ -43,6 +43,7 @@ from .storage import (
     save_identification,
 )
 from .variational import fit_variational, variational_elbo_loss
+from .refine import RefineResult, ShootingWindows, refine_simulation, shooting_windows  # simulation-error refinement
 
 __all__ = [
     "AT_BOUND_RTOL",
@@ -55,6 +56,8 @@ __all__ = [
     "Identification",
     "IdentificationFileError",
     "PrefitResult",
+    "RefineResult",
+    "ShootingWindows",
     "StructurePosterior",
     "VariationalDefaults",
     "VariationalFitResult",
@@ -82,8 +85,10 @@ __all__ = [
     "prefit_structure",
     "read_identification_file",
     "recipe_model",
+    "refine_simulation",
     "save_identification",
     "set_optimal_variational_distribution",
+    "shooting_windows",
     "split_variational_parameters",
     "standardised_problem",
     "start_entries",
