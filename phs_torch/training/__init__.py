@@ -15,9 +15,9 @@ from .collapsed import (
 from .exact import exact_mll_loss, fit_exact, marginal_closure
 from .identify import Identification, identify
 from .laplace import StructurePosterior, entry_standard_errors, laplace_structure
-from .lbfgs import lbfgs
-from .multistart import best_of_starts
 from .optimizers import (
+    best_of_starts,
+    lbfgs,
     VARIATIONAL_DEFAULTS,
     VariationalDefaults,
     split_variational_parameters,

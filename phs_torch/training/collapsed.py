@@ -38,9 +38,7 @@ from ..likelihoods import learned_noise_covar
 from ..models import VariationalPHSModel
 from ..noise import BandedNoise, RegressionNoise
 from ..validation import check_int, check_positive
-from .lbfgs import lbfgs
-from .multistart import best_of_starts
-from .optimizers import split_variational_parameters
+from .optimizers import best_of_starts, lbfgs, split_variational_parameters
 from .datasets import dataset_tensors
 from .results import FitResult, restore_best_point, warn_if_unmoved, warn_unexcited_gains
 from .whitened import banded_statistics, whitened_statistics

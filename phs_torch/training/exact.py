@@ -26,9 +26,8 @@ from ..models import ExactPHSModel
 from ..settings import exact_computations
 from ..validation import check_int, check_positive
 from .bounds import warn_at_bounds
-from .lbfgs import lbfgs
 from .marginal import negative_log_marginal
-from .multistart import best_of_starts
+from .optimizers import best_of_starts, lbfgs
 from .prefit import prefit_start
 from .results import FitResult, restore_best_point, warn_if_unmoved, warn_unexcited_gains
 

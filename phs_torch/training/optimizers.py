@@ -1,18 +1,90 @@
-r"""The optimisers of the sparse variational model, shared by :func:`~phs_torch.fit_variational` and
-the variational LightningModule: natural-gradient steps (``gpytorch.optim.NGD``) on the variational
-distribution q(v) when it is parametrised naturally, Adam on everything else, and one set of defaults."""
+r"""The optimisers of every fit of this package.
+
+* **L-BFGS** (:func:`lbfgs`), the settings of every full-batch fit (exact MLL, collapsed bound, the Lightning
+  modules): strong-Wolfe line search, ``max_eval = ceil(1.25 max_iter)``, a gradient tolerance of 1e-9 and a
+  history of 50 pairs.
+* **Multi-start** (:func:`best_of_starts`): type-II maximum likelihood for GP-PHS models has local optima (the
+  best known is r = 0, where the dissipation is explained away as noise); fitting from several values of the J/R
+  entries and the signal variance and keeping the lowest final loss is the usual remedy, which neither gpytorch
+  nor torch.optim offers (a few lines around any fit function).
+* **The sparse variational model's** (:func:`variational_optimizers`), shared by
+  :func:`~phs_torch.fit_variational` and the variational LightningModule: natural-gradient steps
+  (``gpytorch.optim.NGD``) on the variational distribution q(v) when it is parametrised naturally, Adam on
+  everything else, and one set of defaults.
+"""
 
 from __future__ import annotations
 
+import copy
+import math
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from typing import Protocol, TypeVar
 
 import gpytorch
 import torch
-from torch import nn
+from linear_operator.utils.errors import NotPSDError
+from torch import Tensor, nn
 
 from ..models import VariationalPHSModel
 
-__all__ = ["VARIATIONAL_DEFAULTS", "VariationalDefaults", "split_variational_parameters", "variational_optimizers"]
+__all__ = ["VARIATIONAL_DEFAULTS", "VariationalDefaults", "best_of_starts", "lbfgs", "split_variational_parameters",
+           "variational_optimizers"]
+
+
+def lbfgs(params: Iterable[torch.Tensor], *, max_iter: int, tolerance: float, lr: float = 1.0,
+          history_size: int = 50) -> torch.optim.LBFGS:
+    """``torch.optim.LBFGS`` over ``params``; one ``step(closure)`` runs up to ``max_iter``
+    iterations and stops when the loss changes by less than ``tolerance``."""
+    return torch.optim.LBFGS(
+        list(params),
+        lr=lr,
+        max_iter=max_iter,
+        max_eval=int(math.ceil(1.25 * max_iter)),
+        tolerance_grad=1e-9,
+        tolerance_change=tolerance,
+        history_size=history_size,
+        line_search_fn="strong_wolfe",
+    )
+
+
+class _Result(Protocol):
+    loss: float  # the final loss; lower is better
+
+
+ModelT = TypeVar("ModelT", bound=nn.Module)
+ResultT = TypeVar("ResultT", bound=_Result)
+
+
+def best_of_starts(model: ModelT, starts: Sequence[Callable[[ModelT], None]],
+                   fit: Callable[[ModelT], ResultT]) -> ResultT:
+    """Run ``fit(model)`` from each start and leave ``model`` at the best one (lowest ``.loss``).
+
+    Every start begins from the model as it was when this was called; ``start(model)`` then sets its
+    values. A start whose fit breaks down numerically (``FloatingPointError``, ``NotPSDError``,
+    ``torch.linalg.LinAlgError``, or a non-finite final loss) is skipped. Returns the best start's
+    result; the model is left in eval mode. If every start breaks down, the model is restored to its
+    initial values and ``FloatingPointError`` is raised.
+    """
+    initial = copy.deepcopy(model.state_dict())
+    best: tuple[ResultT, dict[str, Tensor]] | None = None
+    for start in starts:
+        model.load_state_dict(initial)
+        start(model)
+        try:
+            result = fit(model)
+        except (FloatingPointError, NotPSDError, torch.linalg.LinAlgError):
+            continue
+        if not math.isfinite(result.loss):
+            continue
+        if best is None or result.loss < best[0].loss:
+            best = (result, copy.deepcopy(model.state_dict()))
+    if best is None:
+        model.load_state_dict(initial)
+        raise FloatingPointError("every start of the fit broke down numerically")
+    model.load_state_dict(best[1])
+    model.eval()
+    return best[0]
 
 
 @dataclass(frozen=True)
