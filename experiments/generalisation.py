@@ -36,6 +36,9 @@ Recipes:
   units), ``identify-basis4-learned`` (one weight variance per degree, by the marginal likelihood);
 * ``identify-hypermix``: ``identify`` with bands from a Laplace mixture over all hyperparameters
   (:mod:`hyper_mixture`: 8 draws of the kernel, noise and J/R parameters, 8 paths each);
+* ``identify-variational``: ``identify(model="variational")``, the sparse model by the one recipe with the banded
+  error model (``identify-variational-w4`` ... ``-w32``: its band fixed at 4, 8, 16 or 32 lags; ``--longer 20``
+  makes every training trajectory 20 times longer, the large-data suite);
 * ``identify-hm52``: a Matern-5/2 prior on H (``identify(hamiltonian_kernel="matern52")``; no bands: the
   library draws no Matern sample paths, :mod:`matern_features`).
 
@@ -236,6 +239,8 @@ RECIPES: dict[str, Callable[[Case, list, int], Fitted]] = {
     # the levers of identify, one switched off at a time (the lever study of docs/generalisation.md)
     "identify-se": lambda c, tr, s: recipe_identify(c, tr, s, {"time_kernel": "se"}),
     "identify-variational": lambda c, tr, s: recipe_identify(c, tr, s, {"model": "variational"}),
+    **{f"identify-variational-w{w}": (lambda w: lambda c, tr, s: recipe_identify(c, tr, s, {"model": "variational", "band": w}))(w)
+       for w in (4, 8, 16, 32)},
     "identify-cdd": lambda c, tr, s: recipe_identify(c, tr, s, {"noise": "derivatives"}),
     "identify-diag": lambda c, tr, s: recipe_identify(c, tr, s, {"noise": "diagonal"}),
     "identify-given": lambda c, tr, s: recipe_identify(c, tr, s, {"start": "given"}),
