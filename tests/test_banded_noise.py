@@ -27,6 +27,7 @@ from phs_torch.noise import (
     errors_in_variables_covariance,
     trajectory_positions,
 )
+from phs_torch.bands import sample_identified
 from phs_torch.structure import PHSStructure
 from phs_torch.systems.suite import get_suite_case
 from phs_torch.training import collapsed_bound, identify
@@ -146,6 +147,13 @@ def test_identify_variational_learns_the_damping_like_the_exact_model():
     # its J/R Laplace approximation is that of the collapsed bound: a standard error like the exact model's
     value, se = next(iter(ident.entry_standard_errors().values()))
     assert se > 0 and abs(value - d) < 4 * se
+    # and its bands draw J/R from it: wider than with point J/R, around the mean trajectory
+    x0, tt = x[0][0], torch.linspace(0, 4, 21, dtype=D64)
+    point = sample_identified(ident, x0, tt, num_samples=16, structure_posterior=None)
+    laplace = sample_identified(ident, x0, tt, num_samples=16)
+    assert point.shape == laplace.shape == (21, 16, 2)
+    assert bool((laplace[-1].std(0) > point[-1].std(0)).all())
+    assert float((laplace[-1].median(0).values - ident.rollout(x0, tt)[-1]).abs().max()) < 3 * float(laplace[-1].std(0).max())
 
 
 def test_identify_variational_refuses_what_it_cannot_do():

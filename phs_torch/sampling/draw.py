@@ -163,7 +163,8 @@ def _point_structure(structure: PHSStructure, S: int, n: int) -> tuple[PHSStruct
         return copied, structure.skew().detach().expand(S, n, n).clone(), structure.dissipation().detach().expand(S, n, n).clone()
 
 
-def _resolve_structure_posterior(model: ExactPHSModel, value: StructurePosteriorLike) -> StructurePosterior | None:
+def _resolve_structure_posterior(model: ExactPHSModel | VariationalPHSModel,
+                                 value: StructurePosteriorLike) -> StructurePosterior | None:
     if isinstance(value, str):
         if value != "laplace":
             raise ValueError(f"`structure_posterior` must be None, 'laplace' or a StructurePosterior; got {value!r}")
@@ -225,8 +226,10 @@ def _draw_exact(model: ExactPHSModel, S: int, F: int, frequencies: str, gen: tor
 @draw_paths.register
 def _draw_variational(model: VariationalPHSModel, S: int, F: int, frequencies: str, gen: torch.Generator | None,
                       structure_posterior: StructurePosteriorLike) -> HamiltonianSamples:
-    if structure_posterior is not None:
-        raise ValueError("`structure_posterior` is supported for the exact model only")
+    # a J/R posterior (e.g. the Laplace approximation of the collapsed bound, Identification.structure_posterior):
+    # J/R drawn independently of H, whose q(u) does not depend on them (the exact model conditions each H draw on
+    # its own J/R instead)
+    posterior = _resolve_structure_posterior(model, structure_posterior)
     mean = model.hamiltonian_mean
     if isinstance(mean, PolynomialMean) and mean.weight_covariance is not None:
         raise ValueError("a polynomial mean with a weight posterior (condition_on_basis) is supported for the exact model "
@@ -243,5 +246,8 @@ def _draw_variational(model: VariationalPHSModel, S: int, F: int, frequencies: s
         u = L @ (v.unsqueeze(-1) + L_S @ randn((M, S), gen, Z))  # u_s = L v_s ~ q(u): (M, S)
         c = torch.cholesky_solve(u - prior_at_Z, L).T  # (S, M)
     structure, skew, dissipation = _point_structure(model.structure, S, n)
+    if posterior is not None:
+        with torch.no_grad():
+            skew, dissipation = posterior.interconnections(model.structure, posterior.sample(S, gen).to(Z))
     update = InducingValueUpdate(Z.clone(), c, inv_lam.clone(), outputscale.clone())
     return HamiltonianSamples(prior, [update], structure, skew, dissipation, _mean_path(model), _transform(model))
