@@ -27,7 +27,7 @@ import warnings
 
 import torch
 
-SIZES = {10_000: (10, 1_000), 100_000: (20, 5_000), 1_000_000: (100, 10_000)}
+from bench_variational import bench_data  # the same trajectories (this script's directory is on sys.path)
 
 
 def run_one(N: int, epochs: int, threads: int) -> dict[str, float]:
@@ -35,19 +35,12 @@ def run_one(N: int, epochs: int, threads: int) -> dict[str, float]:
 
     from phs_torch import DiagonalDissipation, PHSStructure
     from phs_torch.derivatives import estimate_derivatives_matern
-    from phs_torch.systems import magnet_oscillator
     from phs_torch.training import fit_variational, standardised_problem, start_entries, variational_recipe_model
 
     torch.set_num_threads(threads)
     warnings.filterwarnings("ignore", category=UserWarning)
-    K, L = SIZES[N]
-    gen = torch.Generator().manual_seed(0)
-    x0 = torch.rand(K, 2, generator=gen, dtype=torch.float64) * 8 - 4
-    t = torch.arange(L, dtype=torch.float64) * 0.01
-    with torch.no_grad():
-        x_true = magnet_oscillator().simulate(x0, t, rtol=1e-8, atol=1e-8)  # (L, K, 2)
-    x = x_true + 0.05 * torch.randn(x_true.shape, generator=gen, dtype=torch.float64)
-    ts, xs = [t] * K, [x[:, k] for k in range(K)]
+    ts, xs = bench_data(N)
+    K = len(ts)
     out: dict[str, float] = {"N": N}
 
     start = time.perf_counter()

@@ -31,15 +31,10 @@ import torch
 SIZES = {10_000: (10, 1_000), 100_000: (20, 5_000), 1_000_000: (100, 10_000)}
 
 
-def run_one(N: int, epochs: int, threads: int) -> dict[str, float]:
-    from phs_torch import DiagonalDissipation, PHSStructure, VariationalPHSModel, as_dataset
-    from phs_torch.data import prepare_data
+def bench_data(N: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """The trajectories of size N (see the module doc): times and noisy states, one tensor each per trajectory."""
     from phs_torch.systems import magnet_oscillator
-    from phs_torch.training import fit_variational
-    from phs_torch.derivatives import estimate_derivatives_windowed
 
-    torch.set_num_threads(threads)
-    warnings.filterwarnings("ignore", category=UserWarning)
     K, L = SIZES[N]
     gen = torch.Generator().manual_seed(0)
     x0 = torch.rand(K, 2, generator=gen, dtype=torch.float64) * 8 - 4
@@ -47,7 +42,19 @@ def run_one(N: int, epochs: int, threads: int) -> dict[str, float]:
     with torch.no_grad():
         x_true = magnet_oscillator().simulate(x0, t, rtol=1e-8, atol=1e-8)  # (L, K, 2)
     x = x_true + 0.05 * torch.randn(x_true.shape, generator=gen, dtype=torch.float64)
-    ts, xs = [t] * K, [x[:, k] for k in range(K)]
+    return [t] * K, [x[:, k] for k in range(K)]
+
+
+def run_one(N: int, epochs: int, threads: int) -> dict[str, float]:
+    from phs_torch import DiagonalDissipation, PHSStructure, VariationalPHSModel, as_dataset
+    from phs_torch.data import prepare_data
+    from phs_torch.training import fit_variational
+    from phs_torch.derivatives import estimate_derivatives_windowed
+
+    torch.set_num_threads(threads)
+    warnings.filterwarnings("ignore", category=UserWarning)
+    ts, xs = bench_data(N)
+    K = len(ts)
 
     start = time.perf_counter()
     first = estimate_derivatives_windowed(ts[0], xs[0])

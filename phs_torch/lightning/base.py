@@ -26,6 +26,7 @@ from ..errors import ConfigError
 from ..models import hyperparameter_values
 from ..sampling import HamiltonianSamples, sample_hamiltonians
 from ..structure import PHSStructure, build_structure, validate_structure_spec
+from .one_recipe import recipe_checks
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_KEY", "PHSLightningModule", "evaluation_step"]
 
@@ -64,6 +65,8 @@ class PHSLightningModule(pl.LightningModule):
         build_structure(self.structure_spec)  # fail fast: every field is checked here
         self.model: nn.Module | None = None
         self._pending_initial_fit: PHSData | None = None  # see setup / on_fit_start
+        self._recipe_state: dict[str, Any] | None = None  # the one recipe's problem, pre-fit Jacobian and values
+        self.fit_warnings: list[str] = []
 
     # ------------------------------------------------------------------ subclass API
     def build_model(self, data: PHSData) -> nn.Module:
@@ -99,6 +102,21 @@ class PHSLightningModule(pl.LightningModule):
         """With :attr:`needs_error_model`, the ``window`` (time-GP windows, points) and ``band`` (lags) of a banded
         error model (the variational model's, :class:`~phs_torch.derivatives.BandedJoint`); empty: the dense one."""
         return {}
+
+    @property
+    def recipe(self) -> str:
+        """``"robust"`` (the one recipe) or ``"paper"`` (a module without the option, or an older checkpoint)."""
+        return self.hparams.get("recipe", "paper")
+
+    def on_fit_end(self) -> None:
+        """The one recipe's checks (step 5): entries at a bound, entries the fit moved far from the pre-fit
+        (:func:`~phs_torch.lightning.one_recipe.recipe_checks`); nothing for the paper recipe."""
+        if self.recipe != "robust" or self.model is None:
+            return
+        prefit = None if self._recipe_state is None else self._recipe_state["prefit"]
+        messages = recipe_checks(self.model.structure, self.model.data_structure, prefit, self.hparams.disagreement,
+                                 warn=self._trainer is None or self.trainer.is_global_zero)
+        self.fit_warnings = list(dict.fromkeys(self.fit_warnings + messages))
 
     # ------------------------------------------------------------------ building
     def new_structure(self) -> PHSStructure:

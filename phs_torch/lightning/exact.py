@@ -48,7 +48,7 @@ from ..training import (
     recipe_model,
 )
 from .base import PHSLightningModule
-from .one_recipe import recipe_checks, recipe_problem
+from .one_recipe import recipe_problem
 from .progress import EvaluationBar
 
 __all__ = ["ExactPHSLightningModule"]
@@ -111,12 +111,6 @@ class ExactPHSLightningModule(PHSLightningModule):
         self.automatic_optimization = False  # one L-BFGS step per epoch, driven by training_step
         self.evaluations = 0  # loss evaluations in this process: the first fit's and the training steps'
         self.first_fit_evaluations = 0
-        self.fit_warnings: list[str] = []
-        self._recipe_state: dict[str, Any] | None = None  # the robust recipe's problem, pre-fit Jacobian and values
-
-    @property
-    def recipe(self) -> Recipe:
-        return self.hparams.recipe
 
     @property
     def needs_error_model(self) -> bool:
@@ -225,15 +219,6 @@ class ExactPHSLightningModule(PHSLightningModule):
         values = {"train/loss": loss, "train/evaluations": float(self.evaluations), **self.learned_values()}
         self.log_dict({k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}, sync_dist=True)
         self.log("loss", torch.tensor(loss, dtype=torch.float64), prog_bar=True, logger=False, sync_dist=True)
-
-    def on_fit_end(self) -> None:
-        """The robust recipe's checks (step 5): entries at a bound, entries the GP fit moved far from the pre-fit."""
-        if self.recipe != "robust" or self.model is None:
-            return
-        prefit = None if self._recipe_state is None else self._recipe_state["prefit"]
-        messages = recipe_checks(self.model.structure, self.model.data_structure, prefit, self.hparams.disagreement,
-                                 warn=self._trainer is None or self.trainer.is_global_zero)
-        self.fit_warnings = list(dict.fromkeys(self.fit_warnings + messages))
 
     def fit_record(self) -> dict[str, Any]:
         """What the training did: the final loss (negative log marginal likelihood per observation),

@@ -62,7 +62,7 @@ from ..training import (
     variational_recipe_model,
 )
 from .base import PHSLightningModule
-from .one_recipe import recipe_checks, recipe_problem
+from .one_recipe import recipe_problem
 
 __all__ = ["VariationalPHSLightningModule"]
 
@@ -198,13 +198,7 @@ class VariationalPHSLightningModule(PHSLightningModule):
         self.units: dict[str, Any] | None = None  # the data's standardised units (second-order data)
         self._trajectory: Tensor | None = None  # the rows' trajectory ids (collapsed mode)
         self._last_batch: dict[str, Tensor] | None = None
-        self._recipe_state: dict[str, Any] | None = None  # the one recipe's problem, pre-fit Jacobian and values
         self.banded_noise: BandedNoise | None = None  # the one recipe's noise of the training rows
-        self.fit_warnings: list[str] = []
-
-    @property
-    def recipe(self) -> str:
-        return self.hparams.get("recipe", "paper")  # (checkpoints written before the one recipe: the paper's)
 
     @property
     def needs_error_model(self) -> bool:
@@ -390,15 +384,6 @@ class VariationalPHSLightningModule(PHSLightningModule):
     def on_train_epoch_end(self) -> None:
         values = self.learned_values()
         self.log_dict({k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}, sync_dist=True)
-
-    def on_fit_end(self) -> None:
-        """The one recipe's checks (step 5): entries at a bound, entries the fit moved far from the pre-fit."""
-        if self.recipe != "robust" or self.model is None:
-            return
-        prefit = None if self._recipe_state is None else self._recipe_state["prefit"]
-        messages = recipe_checks(self.model.structure, self.model.data_structure, prefit, self.hparams.disagreement,
-                                 warn=self._trainer is None or self.trainer.is_global_zero)
-        self.fit_warnings = list(dict.fromkeys(self.fit_warnings + messages))
 
     def fit_record(self) -> dict[str, Any]:
         """The last epoch's loss (the mean negative ELBO per output of its minibatches, or in collapsed mode the
