@@ -113,10 +113,13 @@ def test_cli_resume_continues_the_run_and_its_log(tmp_path, monkeypatch):
 
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX processes")
 def test_two_concurrent_fits_in_one_directory_keep_both_models(tmp_path):
-    env = dict(os.environ, PYTHONWARNINGS="ignore", PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
+    # one thread each: the two processes share the cores; the paper recipe (cheaper) since the test is of the
+    # run folders, not of the recipe
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONWARNINGS="ignore",
+               PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]))
     procs = [
-        subprocess.Popen([sys.executable, "-m", "phs_torch", "fit", "--config", "magnet_exact",
-                          "--data.source_options", f"{{num_points: 51, seed: {seed}}}", "--model.init_args.max_iter", "15",
+        subprocess.Popen([sys.executable, "-m", "phs_torch", "fit", "--config", "magnet_exact", "--model.init_args.recipe", "paper",
+                          "--data.source_options", f"{{num_points: 41, seed: {seed}}}", "--model.init_args.max_iter", "10",
                           "--known_system.system", "none", "--trainer.enable_progress_bar", "false"],
                          cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         for seed in (0, 1)
