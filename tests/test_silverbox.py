@@ -86,13 +86,13 @@ def test_simulate_answers_in_the_datas_units(fitted):
 
     ckpt = fitted / "outputs" / "silverbox" / "version_0" / "checkpoints" / "silverbox.ckpt"
     sb = load_silverbox()
-    seg = slice(sb.validation.start, sb.validation.start + 300)
+    seg = slice(sb.validation.start, sb.validation.start + 60)  # ~7 periods of the ~68 Hz resonance
     t = sb.t[seg] - sb.t[seg][0]
     np.savez(fitted / "in.npz", t=t, u=sb.u[seg])
     out = fitted / "out.npz"
     main(["simulate", "--ckpt_path", str(ckpt), "--input", str(fitted / "in.npz"), "--out", str(out), "--plot", "false"])
     got = np.load(out)
-    assert got["mean"].shape == (300, 2) and np.allclose(got["x0"], 0.0)
+    assert got["mean"].shape == (60, 2) and np.allclose(got["x0"], 0.0)
     module = load_phs_checkpoint(ckpt)
     units = SecondOrderUnits.from_dict(module.units)
     tt, uu = torch.as_tensor(t), torch.as_tensor(sb.u[seg])[:, None]
