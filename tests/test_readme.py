@@ -65,7 +65,7 @@ def test_every_python_block_runs_as_written(tmp_path, monkeypatch):
     r = float(first["structure"].dissipation()[1, 1].detach())
     assert abs(r - 0.1) < 0.02 and first["traj"].shape == (2001, 1, 2)
     assert first["model"].data_structure is first["structure"]
-    assert first["bands"].trajectories.shape == (10001, 64, 1, 2)
+    assert first["bands"].trajectories.shape == (2001, 64, 1, 2)
 
 
 @pytest.mark.parametrize("page", [p for p in DOCS if python_blocks(p)], ids=lambda p: p.name)
