@@ -32,7 +32,7 @@ def _input(t: torch.Tensor) -> torch.Tensor:
 def duffing():
     true = KnownPHS(_hamiltonian, PHSStructure(2, J=[[0.0, 1.0], [-1.0, 0.0]], R=[[0.0, 0.0], [0.0, DAMPING]],
                                                 G=[[0.0], [GAIN]]))
-    t = torch.linspace(0, 60, 400, dtype=D64)
+    t = torch.linspace(0, 40, 267, dtype=D64)  # the step of 400 points on [0, 60]; margins below stay wide
     traj = simulate(true, torch.tensor([0.5, 0.0]), t, u=_input, noise_std=1e-3, seed=0)
     data = prepare_data(t, traj.x[:, :1], u=traj.u, order=2, noise_scale=1.0)  # positions only
     structure = PHSStructure(2, J=[[0.0, 1.0], [-1.0, 0.0]], R=DiagonalDissipation(2, [0.0, 1.0], [False, True]),
@@ -50,7 +50,7 @@ def test_velocity_and_acceleration_estimates(duffing):
     _, traj, data = duffing
     v_true, a_true = traj.x_true[:, 1] / MASS, traj.dx_true[:, 1] / MASS
     inner = slice(10, -10)
-    # measured: max errors 0.0075 (velocity, amplitude ~1.2) and 0.10 (acceleration, amplitude 1.6) over all rows
+    # measured: max errors 0.0072 (velocity, amplitude ~1.2) and 0.034 (acceleration, amplitude 1.6) on the inner rows
     assert float((data.x[inner, 1] - v_true[inner]).abs().max()) < 0.02
     assert float((data.dx[inner, 1] - a_true[inner]).abs().max()) < 0.2
 
@@ -60,13 +60,13 @@ def test_damping_gain_and_potential_are_recovered(duffing):
     model, traj, _ = duffing
     d = float(model.structure.dissipation()[1, 1])
     g = float(model.structure.G.matrix()[1, 0])
-    assert abs(d - DAMPING / MASS) < 0.05 * DAMPING / MASS, d  # measured 0.2004 vs 0.2
-    assert abs(g - GAIN / MASS) < 0.02 * GAIN / MASS, g  # measured 0.50009 vs 0.5
+    assert abs(d - DAMPING / MASS) < 0.05 * DAMPING / MASS, d  # measured 0.2001 vs 0.2
+    assert abs(g - GAIN / MASS) < 0.02 * GAIN / MASS, g  # measured 0.49992 vs 0.5
     q = torch.linspace(float(traj.x[:, 0].min()), float(traj.x[:, 0].max()), 50, dtype=D64)
     V = model.predict_hamiltonian(torch.stack([q, torch.zeros_like(q)], -1))
     V_true = (K1 * q**2 / 2 + K3 * q**4 / 4) / MASS
     err = (V - V.mean()) - (V_true - V_true.mean())
-    assert float(err.square().mean().sqrt()) < 0.01 * float(V_true.max() - V_true.min())  # measured 0.04 %
+    assert float(err.square().mean().sqrt()) < 0.01 * float(V_true.max() - V_true.min())  # measured 0.05 %
     # the kinetic part is the prior mean: dH/dp = p
     p = torch.linspace(-1, 1, 5, dtype=D64)
     grad = model.predict_gradient(torch.stack([torch.zeros_like(p), p], -1))
