@@ -38,3 +38,20 @@ def magnet_fit():
         warnings.simplefilter("ignore")
         fit_exact(model)
     return model, traj
+
+
+@pytest.fixture(scope="session")
+def suite_case():
+    """``suite_case(name)``: the generalisation-suite case ``name``, one instance per session, so that its clean
+    training trajectories (tight-tolerance simulations, the slow part) are simulated once for all test files.
+    Do not modify the case (fresh structures come from ``case.make_structure()``)."""
+    from phs_torch.systems.suite import get_suite_case
+
+    cache: dict = {}
+
+    def get(name: str):
+        if name not in cache:
+            cache[name] = get_suite_case(name)
+        return cache[name]
+
+    return get

@@ -28,7 +28,6 @@ from phs_torch.noise import (
     trajectory_positions,
 )
 from phs_torch.structure import PHSStructure
-from phs_torch.systems.suite import get_suite_case
 from phs_torch.training import collapsed_bound, identify
 
 D64 = torch.float64
@@ -123,15 +122,15 @@ def test_windowed_joint_posterior_approaches_the_dense_one():
         assert float((got - ref).abs().max() / ref.abs().max()) < 2e-2
 
 
-def _pendulum(seed: int, points: int = 120):
+def _pendulum(suite_case, seed: int, points: int = 120):
     """The suite's damped pendulum (b = 0.12), the first ``points`` samples of its two noisy trajectories."""
-    case = get_suite_case("pendulum")
+    case = suite_case("pendulum")
     data = case.training_data(seed)
     return [d.t[:points] for d in data], [d.x[:points] for d in data], case
 
 
-def test_identify_variational_learns_the_damping_like_the_exact_model():
-    t, x, case = _pendulum(0)
+def test_identify_variational_learns_the_damping_like_the_exact_model(suite_case):
+    t, x, case = _pendulum(suite_case, 0)
     d = case.true_entries["b"]
     found = {}
     for kind in ("exact", "variational"):
@@ -148,8 +147,8 @@ def test_identify_variational_learns_the_damping_like_the_exact_model():
     assert se > 0 and abs(value - d) < 4 * se
 
 
-def test_identify_variational_refuses_what_it_cannot_do():
-    t, x, case = _pendulum(1, 40)
+def test_identify_variational_refuses_what_it_cannot_do(suite_case):
+    t, x, case = _pendulum(suite_case, 1, 40)
     structure = case.make_structure()
     with pytest.raises(ValueError, match="Matern"):
         identify(t, x, structure, model="variational", time_kernel="se")

@@ -39,10 +39,10 @@ ALL_CASES = SUITE_CASES + HELDOUT_CASES
 
 
 @pytest.fixture(scope="module")
-def cases():
-    """Every case (the suite and the held-out ones), with its clean training trajectories simulated once (the slow
-    part, ~40 s)."""
-    out = {name: get_suite_case(name) for name in ALL_CASES}
+def cases(suite_case):
+    """Every case (the suite and the held-out ones), with its clean training trajectories simulated once per
+    session (the slow part)."""
+    out = {name: suite_case(name) for name in ALL_CASES}
     for case in out.values():
         case.clean_training()
     return out
