@@ -103,7 +103,7 @@ def test_bad_npz_files_name_the_key_and_file(tmp_path, magnet_arrays):
     (tmp_path / "data.txt").write_text("1 2 3")
     _fails("unsupported file type", path=str(tmp_path / "data.txt"))
     (tmp_path / "broken.npz").write_text("not a zip")
-    _fails("cannot be read as an .npz", path=str(tmp_path / "broken.npz"))
+    _fails("not an .npz archive", path=str(tmp_path / "broken.npz"))
 
 
 def test_bad_csv_files_name_the_column(tmp_path):
