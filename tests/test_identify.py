@@ -254,7 +254,7 @@ def test_identification_computes_its_laplace_approximation_once(identified, monk
     fresh = type(ident)(ident.model, ident.structure, ident.standardisation, ident.estimate)
     calls = []
     monkeypatch.setattr(sys.modules["phs_torch.training.identification"], "laplace_structure",
-                        lambda m: calls.append(1) or laplace_structure(m))
+                        lambda m, objective=None: calls.append(1) or laplace_structure(m, objective))
     x0, tt = torch.tensor([1.0, 0.0], dtype=D64), torch.linspace(0, 2, 11, dtype=D64)
     first = sample_identified(fresh, x0, tt, num_samples=4, seed=0)
     again = sample_identified(fresh, x0, tt, num_samples=4, seed=0)

@@ -71,7 +71,7 @@ class Identification:
         """``{entry: (value, standard error)}`` of the learned J/R/G entries in the data's units, from the Laplace
         approximation of the marginal likelihood (:func:`~phs_torch.training.entry_standard_errors`)."""
         posterior = self.structure_posterior() if self.model.structure.is_constant else None
-        return entry_standard_errors(self.model, posterior)
+        return entry_standard_errors(self.model, posterior, self.objective)
 
     def rollout(self, x0: Tensor, t: Tensor, u: InputSignal = None, **odeint_kwargs: Any) -> Tensor:
         """Posterior-mean trajectory from ``x0 ((B,) n)`` at times ``t (T,)`` in the data's units: ``(T, [B,] n)``."""

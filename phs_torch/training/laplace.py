@@ -158,8 +158,8 @@ def _raw_covariance(model: ExactPHSModel | VariationalPHSModel, objective: Calla
     return named, covariance
 
 
-def entry_standard_errors(model: ExactPHSModel | VariationalPHSModel,
-                          posterior: StructurePosterior | None = None) -> dict[str, tuple[float, float]]:
+def entry_standard_errors(model: ExactPHSModel | VariationalPHSModel, posterior: StructurePosterior | None = None,
+                          objective: Callable[[], Tensor] | None = None) -> dict[str, tuple[float, float]]:
     r"""``{entry: (value, standard error)}`` of every learnable J/R/G entry of a fitted exact model (or of any
     model with its ``posterior``).
 
@@ -170,10 +170,12 @@ def entry_standard_errors(model: ExactPHSModel | VariationalPHSModel,
     summary; a wrapper such as a standardised structure reports its user's entries, in the data's units);
     the parameters of a module of the state under their own names (their constrained values). Entries at a
     bound get 0. ``posterior``: the model's :func:`laplace_structure`, if already computed (its covariance is
-    used instead of a second Hessian).
+    used instead of a second Hessian); ``objective``: a variational model's bound, as for :func:`laplace_structure`.
     """
     if posterior is None:
-        named, cov = _raw_covariance(model)
+        if objective is None and not isinstance(model, ExactPHSModel):
+            raise ValueError("`objective`: a variational model's standard errors need the bound it was fitted by")
+        named, cov = _raw_covariance(model, objective)
     else:
         params_by_name = dict(model.structure.named_parameters())
         named = [(name, params_by_name[name]) for name in posterior.names if name in params_by_name]
