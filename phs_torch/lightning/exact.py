@@ -38,7 +38,6 @@ from ..data import PHSData
 from ..errors import ConfigError
 from ..models import ExactPHSModel
 from ..training import (
-    NOISE_MODELS,
     coarse_fit,
     entry_values,
     exact_mll_loss,
@@ -48,7 +47,7 @@ from ..training import (
     recipe_model,
 )
 from .base import PHSLightningModule
-from .one_recipe import recipe_problem
+from .one_recipe import check_recipe_settings, recipe_problem
 from .progress import EvaluationBar
 
 __all__ = ["ExactPHSLightningModule"]
@@ -95,16 +94,9 @@ class ExactPHSLightningModule(PHSLightningModule):
         disagreement: float = 3.0,
     ) -> None:
         super().__init__(structure)
-        if recipe not in ("robust", "paper"):
-            raise ConfigError(f"model.recipe: must be 'robust' (the one recipe) or 'paper'; got {recipe!r}")
-        if start not in ("given", "prefit"):
-            raise ConfigError(f"model.start: must be 'given' or 'prefit'; got {start!r}")
-        if noise not in NOISE_MODELS:
-            raise ConfigError(f"model.noise: must be one of {list(NOISE_MODELS)}; got {noise!r}")
+        check_recipe_settings(recipe, start, noise, coarse_points)
         if max_iter < 1:
             raise ConfigError(f"model.max_iter: must be a positive int; got {max_iter}")
-        if coarse_points < 10:
-            raise ConfigError(f"model.coarse_points: must be an int >= 10; got {coarse_points}")
         if lr <= 0:
             raise ConfigError(f"model.lr: must be positive; got {lr}")
         self.save_hyperparameters()

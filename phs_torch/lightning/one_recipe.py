@@ -14,6 +14,7 @@ from ..data import PHSData
 from ..errors import ConfigError
 from ..structure import PHSStructure
 from ..training import (
+    NOISE_MODELS,
     PrefitResult,
     RecipeProblem,
     boundary_messages,
@@ -22,7 +23,19 @@ from ..training import (
     start_entries,
 )
 
-__all__ = ["recipe_problem", "recipe_checks"]
+__all__ = ["check_recipe_settings", "recipe_checks", "recipe_problem"]
+
+
+def check_recipe_settings(recipe: str, start: str, noise: str, coarse_points: int) -> None:
+    """The settings both modules share, refused with a :class:`~phs_torch.errors.ConfigError` naming the setting."""
+    if recipe not in ("robust", "paper"):
+        raise ConfigError(f"model.recipe: must be 'robust' (the one recipe) or 'paper'; got {recipe!r}")
+    if start not in ("given", "prefit"):
+        raise ConfigError(f"model.start: must be 'given' or 'prefit'; got {start!r}")
+    if noise not in NOISE_MODELS:
+        raise ConfigError(f"model.noise: must be one of {list(NOISE_MODELS)}; got {noise!r}")
+    if isinstance(coarse_points, bool) or not isinstance(coarse_points, int) or coarse_points < 10:
+        raise ConfigError(f"model.coarse_points: must be an int >= 10; got {coarse_points!r}")
 
 
 def recipe_problem(data: PHSData, structure: PHSStructure, *, noise: str, degree: int, warn_rel_std: float,

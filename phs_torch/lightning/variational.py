@@ -47,7 +47,6 @@ from ..models import VariationalPHSModel, as_hamiltonian_mean, linear_start
 from ..noise import BandedNoise, RegressionNoise
 from ..structure import Standardisation, StandardisedStructure
 from ..training import (
-    NOISE_MODELS,
     VARIATIONAL_DEFAULTS,
     coarse_fit,
     collapsed_bound,
@@ -62,7 +61,7 @@ from ..training import (
     variational_recipe_model,
 )
 from .base import PHSLightningModule
-from .one_recipe import recipe_problem
+from .one_recipe import check_recipe_settings, recipe_problem
 
 __all__ = ["VariationalPHSLightningModule"]
 
@@ -136,8 +135,7 @@ class VariationalPHSLightningModule(PHSLightningModule):
         band: int | None = None,
     ) -> None:
         super().__init__(structure)
-        if recipe not in ("robust", "paper"):
-            raise ConfigError(f"model.recipe: must be 'robust' (the one recipe) or 'paper'; got {recipe!r}")
+        check_recipe_settings(recipe, start, noise, coarse_points)
         if fit_mode is None:
             fit_mode = "collapsed" if recipe == "robust" else "elbo"
         if recipe == "robust":
@@ -152,12 +150,6 @@ class VariationalPHSLightningModule(PHSLightningModule):
             if linear_start:
                 raise ConfigError("model.linear_start: the one recipe starts at its polynomial-H pre-fit; set it to "
                                   "false (or model.recipe: paper)")
-        if start not in ("given", "prefit"):
-            raise ConfigError(f"model.start: must be 'given' or 'prefit'; got {start!r}")
-        if noise not in NOISE_MODELS:
-            raise ConfigError(f"model.noise: must be one of {list(NOISE_MODELS)}; got {noise!r}")
-        if isinstance(coarse_points, bool) or not isinstance(coarse_points, int) or coarse_points < 10:
-            raise ConfigError(f"model.coarse_points: must be an int >= 10; got {coarse_points!r}")
         if isinstance(window, bool) or not isinstance(window, int) or window < 16:
             raise ConfigError(f"model.window: must be an int >= 16; got {window!r}")
         if band is not None and (isinstance(band, bool) or not isinstance(band, int) or not 1 <= band < window // 2):
