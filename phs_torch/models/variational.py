@@ -124,6 +124,19 @@ class VariationalPHSModel(PHSPredictive, gpytorch.models.ApproximateGP):
     def inducing_points(self) -> Tensor:
         return self.variational_strategy.inducing_points
 
+    @torch.no_grad()
+    def set_variational_distribution(self, mean: Tensor, covariance: Tensor) -> None:
+        """Set q(v) (natural or Cholesky parameters) to ``N(mean (M,), covariance (M, M))`` of the whitened inducing
+        values exactly (gpytorch's initialiser, without its random jitter of the mean), and drop stale caches."""
+        dist = self.variational_strategy._variational_distribution
+        jitter_free = getattr(dist, "mean_init_std", 0.0)
+        dist.mean_init_std = 0.0
+        dist.initialize_variational_distribution(
+            gpytorch.distributions.MultivariateNormal(mean.detach(), 0.5 * (covariance + covariance.mT).detach()))
+        dist.mean_init_std = jitter_free
+        self.variational_strategy.variational_params_initialized.fill_(1)
+        self.train(self.training)
+
     def train(self, mode: bool = True) -> "VariationalPHSModel":
         self.variational_strategy._clear_cache()  # gpytorch keeps the last training Cholesky factor otherwise
         return super().train(mode)

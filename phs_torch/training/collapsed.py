@@ -28,7 +28,6 @@ import time
 from collections.abc import Callable, Sequence
 
 import torch
-from gpytorch.distributions import MultivariateNormal
 from linear_operator.utils.errors import NanError, NotPSDError
 from torch import Tensor
 from torch.utils.data import TensorDataset
@@ -95,14 +94,7 @@ def _set_optimal_q(model: VariationalPHSModel, s: dict[str, Tensor]) -> None:
     B = torch.eye(M, dtype=s["AiA"].dtype, device=s["AiA"].device) + s["AiA"]
     S = torch.cholesky_inverse(torch.linalg.cholesky(B))
     S = 0.5 * (S + S.T)
-    mean = S @ s["Aiy"]
-    dist = model.variational_strategy._variational_distribution
-    jitter_free = getattr(dist, "mean_init_std", 0.0)
-    dist.mean_init_std = 0.0
-    dist.initialize_variational_distribution(MultivariateNormal(mean, S))
-    dist.mean_init_std = jitter_free
-    model.variational_strategy.variational_params_initialized.fill_(1)
-    model.train(model.training)  # drop stale caches
+    model.set_variational_distribution(S @ s["Aiy"], S)
 
 
 def _noise_statistics(model: VariationalPHSModel, x: Tensor, y: Tensor, noise: Tensor | None, chunk: int,

@@ -62,7 +62,6 @@ import time
 from dataclasses import dataclass, field
 
 import torch
-from gpytorch.distributions import MultivariateNormal
 from linear_operator.utils.cholesky import psd_safe_cholesky
 from torch import Tensor, nn
 
@@ -283,18 +282,6 @@ def expected_log_likelihood(stats: dict[str, Tensor], mean: Tensor, factor: Tens
     return -0.5 * (quadratic + stats["logdet"] + outputs * math.log(2 * math.pi)) - 0.5 * stats["trace"]
 
 
-def write_variational_distribution(model: VariationalPHSModel, mean: Tensor, covariance: Tensor) -> None:
-    """Set the model's q(v) (natural or Cholesky parameters) to N(mean, covariance)."""
-    dist = model.variational_strategy._variational_distribution
-    jitter_free = getattr(dist, "mean_init_std", 0.0)
-    dist.mean_init_std = 0.0
-    with torch.no_grad():
-        dist.initialize_variational_distribution(MultivariateNormal(mean.detach(), 0.5 * (covariance + covariance.T).detach()))
-    dist.mean_init_std = jitter_free
-    model.variational_strategy.variational_params_initialized.fill_(1)
-    model.train(model.training)  # drop stale caches
-
-
 @dataclass
 class RefineResult:
     """What :func:`refine_simulation` did: the objective per step (negative, per equation-error and window
@@ -426,7 +413,7 @@ def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindow
     if explicit is not None:
         with torch.no_grad():
             F = explicit.factor()
-            write_variational_distribution(model, explicit.mean, F @ F.T)
+            model.set_variational_distribution(explicit.mean, F @ F.T)
     model.eval()
     result.rmse_after = window_rmse(model, windows, substeps=substeps)
     result.output_noise_std = float(log_output_variance.detach().exp().sqrt())
