@@ -29,6 +29,7 @@ import torch
 from torch import Tensor
 
 from ..derivatives import BandedJoint
+from .regression import trajectory_positions
 
 __all__ = ["BandedNoise", "block_innovations", "errors_in_variables_band", "past_blocks"]
 
@@ -64,8 +65,7 @@ def _local_positions(position: Tensor, read: Tensor) -> Tensor:
     gathered subset never reads across a gap as if the rows were consecutive)."""
     gap = torch.ones_like(read, dtype=torch.bool)
     gap[1:] = read[1:] != read[:-1] + 1
-    start = torch.cummax(torch.where(gap, torch.arange(read.shape[0], device=read.device), 0), 0).values
-    return torch.minimum(position, torch.arange(read.shape[0], device=read.device) - start)
+    return torch.minimum(position, trajectory_positions(gap.cumsum(0)))  # each run of consecutive rows as one
 
 
 def errors_in_variables_band(joint: BandedJoint, position: Tensor, jacobian: Tensor | None = None) -> Tensor:

@@ -173,7 +173,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             rows = TensorDataset(problem.X, problem.DX, U_rows, torch.zeros_like(problem.X))
             fit = fit_collapsed(fitted, rows, max_iter=max_iter, tolerance=tolerance, banded_noise=banded)
             warn_at_bounds(fitted.structure)
-            objective = _total_bound(fitted, problem, banded)
+            bound = _total_bound(fitted, problem, banded)
         else:
             fitted = recipe_model(problem, structure, jacobian, **options)
             objective = attach_basis_prior(fitted, prior)
@@ -189,7 +189,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
     for message in dict.fromkeys(messages):
         warnings.warn(message, UserWarning, stacklevel=2)
     return Identification(fitted, structure, problem.standardisation, estimate, list(dict.fromkeys(messages)),
-                          time.perf_counter() - began, info, objective=objective if variational else None)
+                          time.perf_counter() - began, info, objective=bound if variational else None)
 
 
 def _total_bound(model: VariationalPHSModel, problem: RecipeProblem, noise: BandedNoise) -> Callable[[], Tensor]:
