@@ -123,6 +123,46 @@ def test_windowed_joint_posterior_approaches_the_dense_one():
         assert float((got - ref).abs().max() / ref.abs().max()) < 2e-2
 
 
+def test_windows_on_one_grid_share_their_operators_and_give_the_per_window_posterior(monkeypatch):
+    """Uniform sampling: every window reuses the first window's operators; the result equals the posterior
+    computed window by window (the path irregular sampling takes), and a cache carries them to the next call."""
+    import phs_torch.derivatives.banded as banded
+
+    gen = torch.Generator().manual_seed(2)
+    s = torch.linspace(0, 20, 700, dtype=D64)
+    y = torch.stack([torch.sin(2 * s), torch.cos(0.7 * s)]) + 0.05 * torch.randn(2, 700, generator=gen, dtype=D64)
+    ell, sf2 = torch.tensor([0.3, 0.8], dtype=D64), torch.tensor([1.0, 2.0], dtype=D64)
+    s2, c = torch.tensor([0.0025, 0.004], dtype=D64), torch.tensor([0.1, -0.2], dtype=D64)
+    cache: dict = {}
+    shared = banded_joint_posterior("matern52", s, y, ell, sf2, s2, c, width=8, window=128, overlap=40, cache=cache)
+    assert len(cache) == 1
+    monkeypatch.setattr(banded, "_SAME_GRID", -1.0)  # no window matches the first: one posterior per window
+    each = banded_joint_posterior("matern52", s, y, ell, sf2, s2, c, width=8, window=128, overlap=40)
+    for got, ref in zip((shared[0], shared[1], *shared[2]), (each[0], each[1], *each[2])):
+        assert float((got - ref).abs().max() / ref.abs().max()) < 1e-9
+
+
+def test_windows_overlap_by_the_posteriors_reach_on_dense_data():
+    """Dense precise data: the posterior's reach is far below the prior's 3 lengthscales, and windows that overlap
+    by it (the default of the windowed estimator) still give the dense posterior's band and means to 1e-5."""
+    from phs_torch.derivatives.banded import posterior_reach
+
+    gen = torch.Generator().manual_seed(3)
+    t = torch.arange(1200, dtype=D64) * 0.02
+    x = torch.stack([torch.sin(t) + 0.3 * torch.sin(3.1 * t), torch.cos(1.3 * t)], 1)
+    x = x + 0.01 * torch.randn(1200, 2, generator=gen, dtype=D64)
+    dense, joint = estimate_derivatives_matern([t], [x])
+    h = dense.hyperparameters[0]
+    steps = float(h["lengthscale"].max()) / 0.02
+    reach = posterior_reach("matern52", h["lengthscale"], h["outputscale"], h["noise"], 0.02, math.ceil(3 * steps))
+    assert 16 < reach < steps  # within one lengthscale, not three
+    windowed, band = estimate_derivatives_matern([t], [x], window=128, hyperparameters=[h])
+    ref = BandedJoint.from_dense(joint, band.width)
+    assert float((windowed.dx - dense.dx).abs().max() / dense.dx.abs().max()) < 1e-5
+    for got, want in zip((band.xx, band.dx, band.xd, band.dd), (ref.xx, ref.dx, ref.xd, ref.dd)):
+        assert float((got[0] - want[0]).abs().max() / want[0].abs().max()) < 1e-5
+
+
 def _pendulum(suite_case, seed: int, points: int = 120):
     """The suite's damped pendulum (b = 0.12), the first ``points`` samples of its two noisy trajectories."""
     case = suite_case("pendulum")

@@ -25,7 +25,7 @@ from torch import Tensor
 
 from .estimate import DerivativeEstimate
 
-__all__ = ["TimeGPJoint", "joint_posterior", "se_joint", "stationary_terms"]
+__all__ = ["TimeGPJoint", "joint_posterior", "posterior_operators", "se_joint", "stationary_terms"]
 
 
 @dataclass
@@ -74,10 +74,10 @@ def stationary_terms(kind: str, tau: Tensor, ell: Tensor, sf2: Tensor) -> tuple[
     raise ValueError(f"`kind` must be 'se', 'matern52' or 'matern72'; got {kind!r}")
 
 
-def joint_posterior(kind: str, s: Tensor, y: Tensor, ell: Tensor, sf2: Tensor, s2: Tensor, c: Tensor) -> dict[str, Tensor]:
-    """Posterior means ``x, dx (..., n, N)`` and covariances ``Cxx, Cdx, Cdd (..., n, N, N)`` of a time-GP with
-    per-component hyperparameters ``(n,)`` at times ``s (..., N)`` for data ``y (..., n, N)`` (one Cholesky
-    inverse and two products, see the module doc; leading batch dimensions, e.g. windows, broadcast)."""
+def posterior_operators(kind: str, s: Tensor, ell: Tensor, sf2: Tensor, s2: Tensor) -> dict[str, Tensor]:
+    """The data-independent parts of :func:`joint_posterior` at times ``s (..., N)``: the prior blocks ``K``,
+    ``D`` and ``W = (K + s^2 I)^{-1}`` and the covariances ``Cxx, Cdx, Cdd``, each ``(..., n, N, N)`` (the means
+    are ``c + K W (y - c)`` and ``D W (y - c)``)."""
     tau = (s[..., :, None] - s[..., None, :]).unsqueeze(-3)
     K, D, K2 = stationary_terms(kind, tau, ell[:, None, None], sf2[:, None, None])
     eye = torch.eye(s.shape[-1], dtype=s.dtype, device=s.device)
@@ -85,10 +85,18 @@ def joint_posterior(kind: str, s: Tensor, y: Tensor, ell: Tensor, sf2: Tensor, s
     L = torch.linalg.cholesky(K + s2b * eye)
     W = torch.cholesky_inverse(L)
     W = 0.5 * (W + W.mT)
-    alpha = W @ (y - c[:, None]).unsqueeze(-1)
     DW = D @ W
-    return {"x": c[:, None] + (K @ alpha).squeeze(-1), "dx": (D @ alpha).squeeze(-1),
-            "Cxx": s2b * eye - s2b.square() * W, "Cdx": s2b * DW, "Cdd": K2 - DW @ D.mT}
+    return {"K": K, "D": D, "W": W, "Cxx": s2b * eye - s2b.square() * W, "Cdx": s2b * DW, "Cdd": K2 - DW @ D.mT}
+
+
+def joint_posterior(kind: str, s: Tensor, y: Tensor, ell: Tensor, sf2: Tensor, s2: Tensor, c: Tensor) -> dict[str, Tensor]:
+    """Posterior means ``x, dx (..., n, N)`` and covariances ``Cxx, Cdx, Cdd (..., n, N, N)`` of a time-GP with
+    per-component hyperparameters ``(n,)`` at times ``s (..., N)`` for data ``y (..., n, N)`` (one Cholesky
+    inverse and two products, see the module doc; leading batch dimensions, e.g. windows, broadcast)."""
+    ops = posterior_operators(kind, s, ell, sf2, s2)
+    alpha = ops["W"] @ (y - c[:, None]).unsqueeze(-1)
+    return {"x": c[:, None] + (ops["K"] @ alpha).squeeze(-1), "dx": (ops["D"] @ alpha).squeeze(-1),
+            "Cxx": ops["Cxx"], "Cdx": ops["Cdx"], "Cdd": ops["Cdd"]}
 
 
 def se_joint(estimate: DerivativeEstimate) -> TimeGPJoint:

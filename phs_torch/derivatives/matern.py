@@ -27,7 +27,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from .banded import BandedJoint, banded_joint_posterior
+from .banded import BandedJoint, banded_joint_posterior, posterior_reach
 from .estimate import DerivativeEstimate, assemble_estimate
 from .inputs import validated_trajectories
 from .joint import TimeGPJoint, joint_posterior, stationary_terms
@@ -183,6 +183,7 @@ def _windowed(ts: list[Tensor], xs: list[Tensor], max_iter: int, kind: str, wind
     """:func:`estimate_derivatives_matern` with ``window``: the banded error model of every trajectory."""
     smoothed, hypers = [], []
     joint = BandedJoint([], [], [], [])
+    operators: dict = {}  # the windows' operators and reach, shared by trajectories sampled alike
     for k, (tk, xk) in enumerate(zip(ts, xs)):
         N = tk.shape[0]
         a, b = segments(N, _SEGMENT_STEP * _MAX_FIT_POINTS, 1)[0]
@@ -205,12 +206,16 @@ def _windowed(ts: list[Tensor], xs: list[Tensor], max_iter: int, kind: str, wind
             width = band if band is not None else band_width(ell, s)
             if band is None and joint.xx:
                 width = joint.width  # one band for all trajectories (the first one's)
-            # windows overlapping by 3 lengthscales on either side of the kept rows (the windowed entries then equal
-            # the exact posterior's closely, which the band's whitening needs), at least twice the band
-            steps = float(ell.max() / (s[1:] - s[:-1]).median()) if N > 1 else 1.0
-            overlap = max(2 * width, math.ceil(2 * _BAND_LENGTHSCALES * steps))
+            # windows overlapping by the posterior's reach plus the band on either side of the kept rows (the
+            # windowed entries then equal the exact posterior's closely, which the band's whitening needs), at
+            # most 3 lengthscales, at least twice the band
+            step = float((s[1:] - s[:-1]).median()) if N > 1 else 1.0
+            cap = math.ceil(_BAND_LENGTHSCALES * float(ell.max()) / step)
+            reach = posterior_reach(kind, ell, sf2, s2, step, cap, operators) if N > window else cap
+            overlap = max(2 * width, 2 * min(reach + width, cap))
             mean, dmean, (xx, dx, xd, dd) = banded_joint_posterior(kind, s, y, ell, sf2, s2, c, width=width,
-                                                                   window=max(window, 2 * overlap), overlap=overlap)
+                                                                   window=max(window, 2 * overlap), overlap=overlap,
+                                                                   cache=operators)
         rate = sd / T
         smoothed.append(((mu[:, None] + sd[:, None] * mean).mT, (sd.square()[:, None] * xx[..., 0]).mT.clamp_min(0),
                          (rate[:, None] * dmean).mT, (rate.square()[:, None] * dd[..., 0]).mT.clamp_min(0)))
