@@ -106,6 +106,27 @@ def test_collapsed_bound_with_banded_noise_matches_dense_titsias(two_trajectorie
     assert model.likelihood.noise_covar.raw_noise.grad is not None
 
 
+def test_whitened_rows_do_not_depend_on_the_rows_beside_them(two_trajectories):
+    """A row's whitened functional reads its own predecessors only: any subset of rows (contiguous or not, across
+    the trajectories' boundary) whitens to the same values as all rows at once."""
+    from phs_torch.training.whitened import banded_rows
+
+    estimate, joint, jacobian = two_trajectories
+    position = trajectory_positions(estimate.trajectory)
+    band = errors_in_variables_band(BandedJoint.from_dense(joint, 5), position, jacobian)
+    model = VariationalPHSModel(select_inducing_points(estimate.x_smooth, 10), PHSStructure(2, J=[[0, 1], [-1, 0]],
+                                                                                               R=[[0, 0], [0, 0.1]]))
+    L = model.variational_strategy.inducing_factor(model.variational_strategy.inducing_points)
+    x, y = estimate.x_smooth, estimate.dx
+    with torch.no_grad():
+        every = banded_rows(model, L, x, y, band, position, 1.0, 1e-2, torch.arange(x.shape[0]))
+        for rows in (torch.tensor([0, 3, 4, 17, 29, 30, 31, 44]), torch.arange(27, 36)):
+            some = banded_rows(model, L, x, y, band, position, 1.0, 1e-2, rows)
+            for got, want in ((some.A, every.A[:, rows]), (some.y, every.y[rows]), (some.prior, every.prior[rows]),
+                              (some.logdet, every.logdet[rows])):
+                torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+
+
 def test_windowed_joint_posterior_approaches_the_dense_one():
     """Windows overlapping by 2w of several lengthscales: the band equals the dense posterior's lags closely."""
     gen = torch.Generator().manual_seed(1)

@@ -115,30 +115,44 @@ class BandedRows(NamedTuple):
 
 def banded_rows(model: VariationalPHSModel, L: Tensor, x: Tensor, y: Tensor, band: Tensor, position: Tensor,
                 scale: Tensor | float, white: Tensor | float, rows: Tensor) -> BandedRows:
-    """The whitened ``rows (B,)`` (indices into the N rows; each reads its w predecessors in its trajectory) of
+    """The whitened ``rows (B,)`` (ascending indices into the N rows, cheapest when contiguous; each reads its w
+    predecessors in its trajectory) of
     states ``x (N, n)``, targets ``y (N, n)``, the noise ``scale * band + white * I`` (``band (N, w + 1, n, n)``,
     ``position (N,)`` in the trajectory) and the inducing factor ``L (M, M)``; see the module doc."""
     kernel = model.covar_module
     Z = model.variational_strategy.inducing_points
     n, w = kernel.n, band.shape[1] - 1
     W, logdet = block_innovations(band, position, scale, white, rows)  # (B, w + 1, n, n), (B,)
-    lag = torch.arange(w + 1, device=x.device)
-    src = rows[:, None] - torch.minimum(lag, position[rows][:, None])  # (B, w + 1); weight 0 past the start
-    need, local = torch.unique(src, return_inverse=True)
-    A = torch.linalg.solve_triangular(L, kernel.hamiltonian_cross_covariance(Z, x[need]), upper=False)
-    A = A.view(A.shape[0], -1, n)  # (M, U, n)
-    At = sum(torch.einsum("mbj,bij->mbi", A[:, local[:, d]], W[:, d]) for d in range(w + 1))
-    yt = sum(torch.einsum("bij,bj->bi", W[:, d], y[src[:, d]]) for d in range(w + 1))
-    # the trace of sum_{d,e} W_d K(x_{t-d}, x_{t-e}) W_e^T: K(x_{t-d}, x_{t-e}) = G_{e-d}[t-d] for d <= e, with
+    B, P, M = rows.shape[0], (w + 1) * n, Z.shape[0]
+    # the rows read: the span from w rows before the first row to the last (padded with copies of row 0 before
+    # the data start); a row's lag-d predecessor is read even across a trajectory start, where its weight is 0
+    first, span = int(rows[0]), int(rows[-1] - rows[0]) + 1
+    pad = max(0, w - first)
+    read = torch.arange(first - w + pad, first + span, device=x.device)
+    xr, yr = _padded(x[read], pad), _padded(y[read], pad)  # (span + w, n): row b + w is row first + b
+    offset = rows - first  # (B,) each row's place in the span
+    chosen = slice(None) if span == B else offset  # contiguous rows: the stacks as views, without a copy
+    # each row's filter as one (n, (w + 1) n) matrix against its stacked predecessors [r_t, r_{t-1}, ..., r_{t-w}]
+    # (one product per row, not one per lag): the stacks are overlapping, strided views of the rows read, flipped
+    # to oldest first
+    Wt = W.flip(1).permute(0, 2, 1, 3).reshape(B, n, P)  # [W_{t,w} ... W_{t,0}]
+    AT = torch.linalg.solve_triangular(L, kernel.hamiltonian_cross_covariance(Z, xr), upper=False)  # (M, (span + w) n)
+    AT = AT.T.contiguous()  # ((span + w) n, M): row-major, so that each stack is a contiguous (P, M) block
+    stacks = AT.as_strided((span, P, M), (n * M, M, 1))[chosen]  # (B, P, M)
+    At = (Wt @ stacks).permute(2, 0, 1)  # (M, B, n)
+    yt = (Wt @ yr.reshape(-1).as_strided((span, P), (n, 1))[chosen].unsqueeze(-1)).squeeze(-1)
+    # the trace of W_t K_t W_t^T with K_t the prior covariance of the stacked predecessors: its block (a, b)
+    # (oldest first) is K(x_{t-w+a}, x_{t-w+b}) = G_{b-a}[t-w+b] for a <= b (its transpose else),
     # G_g[r] = K(x_r, x_{r-g}) at the rows read, in one batched kernel call
-    d_idx, e_idx = torch.triu_indices(w + 1, w + 1, device=x.device)
-    G = kernel.paired_blocks(x[need].repeat(w + 1, 1), x[(need[None, :] - lag[:, None]).clamp_min(0).reshape(-1)])
-    G = G.view(w + 1, need.shape[0], n, n)
-    K = G[e_idx - d_idx, local[:, d_idx]]  # (B, P, n, n)
-    eye = torch.eye(n, dtype=K.dtype, device=K.device)  # K_ff with the strategy's jitter, as predictions add it
-    K = K + model.variational_strategy.jitter_val * (d_idx == e_idx).to(K.dtype)[:, None, None] * eye
-    terms = (W[:, d_idx] @ K * W[:, e_idx]).sum((-1, -2))  # tr(W_d K_de W_e^T) per pair
-    prior = (terms * torch.where(d_idx == e_idx, 1.0, 2.0).to(terms.dtype)).sum(-1)
+    lag = torch.arange(w + 1, device=x.device)
+    U = xr.shape[0]
+    G = kernel.paired_blocks(xr.repeat(w + 1, 1), xr[(torch.arange(U, device=x.device) - lag[:, None]).clamp_min(0).reshape(-1)])
+    G = G.view(w + 1, U, n, n)
+    a, b = lag[:, None], lag[None, :]
+    Kt = G[(b - a).abs(), offset[:, None, None] + torch.maximum(a, b)]  # (B, w + 1, w + 1, n, n)
+    Kt = torch.where((a > b)[..., None, None], Kt, Kt.transpose(-1, -2)).permute(0, 1, 3, 2, 4).reshape(B, P, P)
+    # K_ff with the strategy's jitter, as predictions add it
+    prior = ((Wt @ Kt) * Wt).sum((-1, -2)) + model.variational_strategy.jitter_val * Wt.square().sum((-1, -2))
     return BandedRows(At, yt, prior, logdet)
 
 
