@@ -243,3 +243,22 @@ class TestPHSKernelGPyTorchConventions(BaseKernelTestCase, unittest.TestCase):
 
     def test_active_dims_range(self):
         pytest.skip("PHSKernel refuses active_dims")
+
+
+def test_new_inputs_at_a_freed_address_are_not_served_from_the_cache():
+    """The pair-geometry cache is keyed by the inputs' address, shape and version: temporaries created and
+    freed in a loop often reuse one address, and each must still get its own blocks (against the uncached path,
+    inputs that require grad)."""
+    kernel = PHSKernel(magnet_structure(), se_kernel(2, [0.8, 1.3], 1.5))
+    gen = torch.Generator().manual_seed(3)
+    base = torch.randn(40, 2, generator=gen, dtype=DT)
+    got = []
+    with torch.no_grad():
+        for k in range(20):
+            x1 = (base * (1.0 + 0.1 * k)).repeat(3, 1)  # a temporary, freed before the next one is made
+            got.append(kernel.paired_blocks(x1, x1.flip(0)))
+            del x1
+    for k in range(20):
+        x1 = (base * (1.0 + 0.1 * k)).repeat(3, 1).requires_grad_()
+        want = kernel.paired_blocks(x1, x1.flip(0)).detach()
+        torch.testing.assert_close(got[k], want, rtol=1e-12, atol=1e-14)

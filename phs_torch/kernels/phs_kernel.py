@@ -140,10 +140,12 @@ class PHSKernel(Kernel):
     def _geometry(self, x1: Tensor, x2: Tensor, diag: bool) -> tuple[Tensor, Tensor, torch.Size]:
         """Hyperparameter-free pair terms: D^2 ``(..., P, n)`` and D D^T ``(..., P, n n)`` with
         D = x1 - x2 over the P pairs, and the pair shape. Cached for the last inputs without grad
-        (training evaluates the same X many times)."""
+        (training evaluates the same X many times); the cache holds the inputs, so that their memory cannot be
+        reused by other tensors with the same address and shape while their key is kept."""
         # inference tensors (torch.inference_mode, as in Lightning's test/predict) carry no version counter
         cacheable = not (x1.requires_grad or x2.requires_grad or x1.is_inference() or x2.is_inference())
-        key = (x1.data_ptr(), x1._version, x1.shape, x2.data_ptr(), x2._version, x2.shape, diag, x1.dtype, x1.device) if cacheable else None
+        key = ((x1.data_ptr(), x1._version, x1.shape, x1.stride(), x2.data_ptr(), x2._version, x2.shape, x2.stride(),
+                diag, x1.dtype, x1.device) if cacheable else None)
         cached = getattr(self, "_geometry_cache", None)
         if cacheable and cached is not None and cached[0] == key:
             return cached[1]
@@ -157,7 +159,7 @@ class PHSKernel(Kernel):
             D = D.reshape(*D.shape[:-3], -1, n)
         out = (D.pow(2), (D.unsqueeze(-1) * D.unsqueeze(-2)).reshape(*D.shape[:-1], n * n), pair_shape)
         if cacheable:
-            self._geometry_cache = (key, out)
+            self._geometry_cache = (key, out, (x1, x2))
         return out
 
     def constant_blocks(self, x1: Tensor, x2: Tensor, diag: bool, A1: Tensor | None, A2: Tensor | None) -> Blocks:
