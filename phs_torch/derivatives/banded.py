@@ -140,12 +140,8 @@ def banded_joint_posterior(kind: str, s: Tensor, y: Tensor, ell: Tensor, sf2: Te
     the module doc), ``chunk`` windows per batched Cholesky; ``cache``: a dict that keeps the operators of a
     window grid and hyperparameters for later calls (trajectories sampled alike)."""
     n, N = y.shape
-    if N <= window:  # one window: the exact posterior
-        post = joint_posterior(kind, s, y, ell, sf2, s2, c)
-        return post["x"], post["dx"], [lags_of(post["Cxx"], width), lags_of(post["Cdx"], width),
-                                       lags_of(post["Cdx"].mT, width), lags_of(post["Cdd"], width)]
     overlap = max(2 * width, overlap or 0)
-    if overlap >= window:
+    if N > window and overlap >= window:  # (a trajectory of at most ``window`` points is one window: exact)
         raise ValueError(f"`window` ({window}) must exceed the overlap ({overlap}, at least twice the band {width})")
     starts, bounds, W = window_layout(N, window, overlap)
     owner = torch.repeat_interleave(torch.arange(starts.shape[0]), bounds[1:] - bounds[:-1]).to(s.device)
