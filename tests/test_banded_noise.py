@@ -177,6 +177,8 @@ def test_windows_overlap_by_the_posteriors_reach_on_dense_data():
     steps = float(h["lengthscale"].max()) / 0.02
     reach = posterior_reach("matern52", h["lengthscale"], h["outputscale"], h["noise"], 0.02, math.ceil(3 * steps))
     assert 16 < reach < steps  # within one lengthscale, not three
+    flat = posterior_reach("matern52", h["lengthscale"], torch.zeros(2, dtype=D64), h["noise"], 0.02, 40)
+    assert flat == 40  # a component without signal has no resolved reach: the cap
     windowed, band = estimate_derivatives_matern([t], [x], window=128, hyperparameters=[h])
     ref = BandedJoint.from_dense(joint, band.width)
     assert float((windowed.dx - dense.dx).abs().max() / dense.dx.abs().max()) < 1e-5

@@ -120,9 +120,12 @@ def _reach(kind: str, ell: Tensor, ratio: Tensor, step: float, cap: int) -> int:
         grid = torch.arange(-half, half + 1, dtype=ell.dtype, device=ell.device) * step
         tau = (grid[:, None] - grid[None, :]).unsqueeze(0)
         K, D, _ = stationary_terms(kind, tau, ell[:, None, None], torch.ones_like(ell)[:, None, None])
-        L = torch.linalg.cholesky(K + ratio[:, None, None] * torch.eye(grid.numel(), dtype=ell.dtype, device=ell.device))
+        L, info = torch.linalg.cholesky_ex(K + ratio[:, None, None] * torch.eye(grid.numel(), dtype=ell.dtype,
+                                                                                   device=ell.device))
         weights = torch.cholesky_solve(torch.stack([K[:, :, half], D[:, half, :]], dim=-1), L).abs()  # (n, P, 2)
         relative = (weights / weights.amax(dim=1, keepdim=True)).amax(dim=(0, 2))  # (P,)
+        if bool(info.any()) or not bool(torch.isfinite(relative).all()):
+            return cap  # (a numerically singular prior, e.g. no noise: the reach is not resolved, keep the cap)
         offsets = (torch.arange(grid.numel(), device=ell.device) - half).abs()
         reach = int(offsets[relative >= _REACH_TOL].max())
         if reach <= half // 2 or half >= cap:
