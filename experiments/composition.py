@@ -55,15 +55,39 @@ def quiet_identify(*args, **kwargs):
 
 def metrics(bands: TrajectoryBands, truth: torch.Tensor, inside: torch.Tensor) -> dict:
     """RMSE of the band mean, coverage at every level over all points and over the (time, initial state) points
-    ``inside (T, B)`` the data's region."""
+    ``inside (T, B)`` the data's region, and the mean width of the 95 % band in stds of the true trajectories."""
     err = bands.mean - truth
+    low95, up95 = bands.band(0.95)
     lower, upper = bands.lower, bands.upper  # (L, T, B, n)
     hit = (truth >= lower) & (truth <= upper)
     cov = {str(level): float(hit[i].to(D64).mean()) for i, level in enumerate(bands.levels)}
     cov_in = {str(level): float(hit[i][inside].to(D64).mean()) for i, level in enumerate(bands.levels)}
     return {"traj_rmse": float(err.pow(2).mean().sqrt()),
             "traj_nrmse": float((err.pow(2).mean((0, 1)).sqrt() / truth.std((0, 1))).mean()),
-            "cov": cov_in, "cov_all": cov, "fraction_inside": float(inside.to(D64).mean())}
+            "cov": cov_in, "cov_all": cov, "fraction_inside": float(inside.to(D64).mean()),
+            "width_95": float(((up95 - low95).mean((0, 1)) / truth.std((0, 1))).mean())}
+
+
+def inside_region(truth: torch.Tensor, models_slices) -> torch.Tensor:
+    """``(T, B)``: every part's true state within ``DEFAULT_WARN_DISTANCE`` training-state stds of its model's nearest
+    training state (``models_slices``: (model, the part's slice of the state))."""
+    ok = torch.ones(truth.shape[:2], dtype=torch.bool)
+    for model, sl in models_slices:
+        ok &= model.training_distance(truth[..., sl].reshape(-1, sl.stop - sl.start)).reshape(truth.shape[:2]) \
+            <= DEFAULT_WARN_DISTANCE
+    return ok
+
+
+def part_alone(ident, system, x0, t, u) -> dict:
+    """A learned part's bands on its own held-out trajectories (its own experiment under another input), and its
+    time-GP's noise std (the error model's scale) against the noise the data were given."""
+    truth = system.simulate(x0, t, u)
+    bands = sample_rollout(LearnedPart("part", ident).samples(NUM_SAMPLES, seed=0), x0, t, u, energy=None,
+                           rtol=1e-6, atol=1e-8)
+    noise = ident.estimate.hyperparameters[0]["noise"].sqrt()
+    given = NOISE * ident.estimate.x_smooth.std(0)
+    return metrics(bands, truth, inside_region(truth, [(ident.model, slice(0, truth.shape[-1]))])) | {
+        "time_gp_noise_std": noise.tolist(), "time_gp_noise_over_given": (noise / given).tolist()}
 
 
 def timed_rollout(samples, x0, t, u, repeats: int = 3) -> tuple[TrajectoryBands, float]:
@@ -114,17 +138,20 @@ def main() -> None:
     ident_direct = quiet_identify(t_train, xc, motor_load().structure, uc)
     direct_seconds = time.perf_counter() - began
 
-    # the test: three initial states under a third voltage
+    # the test: three initial states under a third voltage (the parts alone: their own experiments under other inputs)
     test_u = multisine([1.8, 1.2, 0.8], [0.7, 2.3, 3.9], [0.3, 1.2, 0.0])
+    motor_test_u = stacked(test_u, multisine([0.4, 0.3, 0.2], [1.1, 2.6, 4.4], [0.0, 0.7, 1.1]))
+    load_test_u = stacked(multisine([2.2, 1.5, 1.0], [0.6, 2.2, 4.1], [0.4, 1.0, 2.0]))
     x0 = torch.tensor([[0.0, 0.0, 0.0, 0.0], [0.2, 0.05, 0.1, -0.1], [-0.2, 0.1, -0.1, 0.1]], dtype=D64)
     truth = motor_load().simulate(x0, t_test, test_u)  # (T, B, 4)
 
-    plant = Composite([LearnedPart("motor", ident_motor, ports=["voltage", "shaft"]),
-                       LearnedPart("load", ident_load, ports=["drive"])], [feedback("motor.shaft", "load.drive")])
-    grey = Composite([LearnedPart("motor", ident_motor, ports=["voltage", "shaft"]),
-                      LearnedPart("load", ident_grey, ports=["drive"])], [feedback("motor.shaft", "load.drive")])
-    true_plant = Composite([KnownPart("motor", system=motor(), ports=["voltage", "shaft"]),
-                            KnownPart("load", system=torsion_load(), ports=["drive"])], [feedback("motor.shaft", "load.drive")])
+    shaft = [feedback("motor.shaft", "load.drive")]
+    Lmotor, Lload = LearnedPart("motor", ident_motor, ports=["voltage", "shaft"]), LearnedPart("load", ident_load, ports=["drive"])
+    Kmotor = KnownPart("motor", system=motor(), ports=["voltage", "shaft"])
+    Kload = KnownPart("load", system=torsion_load(), ports=["drive"])
+    plant = Composite([Lmotor, Lload], shaft)
+    grey = Composite([Lmotor, LearnedPart("load", ident_grey, ports=["drive"])], shaft)
+    true_plant = Composite([Kmotor, Kload], shaft)
 
     composed_samples = plant.sample(NUM_SAMPLES, seed=args.seed)
     composed, t_composed = timed_rollout(composed_samples, x0, t_test, test_u)
@@ -144,21 +171,26 @@ def main() -> None:
                                                                                       ident_direct.structure_posterior))
     _, t_direct = timed_rollout(direct_samples, x0, t_test, test_u)
 
-    def inside_parts(models_slices) -> torch.Tensor:
-        ok = torch.ones(truth.shape[:2], dtype=torch.bool)
-        for model, sl in models_slices:
-            ok &= model.training_distance(truth[..., sl].reshape(-1, sl.stop - sl.start)).reshape(truth.shape[:2]) \
-                <= DEFAULT_WARN_DISTANCE
-        return ok
+    inside_composed = inside_region(truth, [(ident_motor.model, slice(0, 2)), (ident_load.model, slice(2, 4))])
+    inside_direct = inside_region(truth, [(ident_direct.model, slice(0, 4))])
 
-    inside_composed = inside_parts([(ident_motor.model, slice(0, 2)), (ident_load.model, slice(2, 4))])
-    inside_direct = inside_parts([(ident_direct.model, slice(0, 4))])
+    # where the composite's band width comes from: one learned part at a time (the other known), and each learned
+    # part alone on held-out trajectories of its own experiment
+    sources = {}
+    for name, parts_of in (("motor", [Lmotor, Kload]), ("load", [Kmotor, Lload])):
+        bands_of, _ = timed_rollout(Composite(parts_of, shaft).sample(NUM_SAMPLES, seed=args.seed), x0, t_test, test_u,
+                                    repeats=1)
+        sources[name] = metrics(bands_of, truth, inside_composed)
+    x0_part = torch.tensor([[0.0, 0.0], [0.1, 0.02], [-0.1, -0.02]], dtype=D64)
+    parts["motor"] |= part_alone(ident_motor, motor(), x0_part, t_test, motor_test_u)
+    parts["load"] |= part_alone(ident_load, torsion_load(), x0_part, t_test, load_test_u)
     balance = energy_balance(plant.sample(8, seed=args.seed), x0, t_test[:51], test_u)
     energy_scale = float(sample_rollout(plant.sample(8, seed=args.seed), x0, t_test[:51], test_u,
                                         energy="evaluate").energy.abs().max())
     out = {
         "composed": metrics(composed, truth, inside_composed),
         "composed_grey_box": metrics(grey_bands, truth, inside_composed),
+        "composed_one_learned_part": sources,
         "direct": metrics(direct, truth, inside_direct) | {"seconds": direct_seconds, "points": len(t_train)},
         "truth": {"traj_rmse": float((true_bands.mean - truth).pow(2).mean().sqrt())},
         "parts": [{"name": name} | info for name, info in parts.items()],
@@ -169,13 +201,23 @@ def main() -> None:
     text = json.dumps(out, indent=2)
     print(text)
     rows = [("(a) parts learned separately, composed", out["composed"]),
-            ("(a') same, grey-box load", out["composed_grey_box"]), ("(b) learned on coupled data", out["direct"])]
-    print("\n| model | traj RMSE | nRMSE | " + " | ".join(f"cov {float(k):.0%}" for k in out["composed"]["cov"]) + " | inside |")
-    print("|---|---|---|" + "---|" * len(DEFAULT_LEVELS) + "---|")
+            ("(a') same, grey-box load", out["composed_grey_box"]),
+            ("(a) with the motor learned, the load known", sources["motor"]),
+            ("(a) with the load learned, the motor known", sources["load"]),
+            ("(b) learned on coupled data", out["direct"])]
+    rows += [(f"the {p['name']} alone, its own experiment under another input", p) for p in out["parts"] if "cov" in p]
+    print("\n| model | traj RMSE | nRMSE | " + " | ".join(f"cov {float(k):.0%}" for k in out["composed"]["cov"])
+          + " | 95 % width | inside |")
+    print("|---|---|---|" + "---|" * len(DEFAULT_LEVELS) + "---|---|")
     for name, r in rows:
         print(f"| {name} | {r['traj_rmse']:.4f} | {r['traj_nrmse']:.3f} | "
-              + " | ".join(f"{v:.3f}" for v in r["cov"].values()) + f" | {r['fraction_inside']:.2f} |")
-    print(f"| (c) the truth (true parts composed) | {out['truth']['traj_rmse']:.1e} | | | | | | |")
+              + " | ".join(f"{v:.3f}" for v in r["cov"].values()) + f" | {r['width_95']:.3f} | {r['fraction_inside']:.2f} |")
+    print(f"| (c) the truth (true parts composed) | {out['truth']['traj_rmse']:.1e} | | | | | | | |")
+    for p in out["parts"]:
+        if "time_gp_noise_std" in p:
+            print(f"{p['name']}: time-GP noise std / the data's noise std = "
+                  + ", ".join(f"{v:.1f}" for v in p["time_gp_noise_over_given"]))
+    print(f"rollout of {NUM_SAMPLES} samples: composite / direct = {out['rollout_seconds']['ratio']:.2f}")
     if args.json:
         with open(args.json, "w") as fh:
             fh.write(text + "\n")

@@ -7,6 +7,8 @@ data's units against their model's predictions, and the errors for bad ports.
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
@@ -153,6 +155,62 @@ def test_learned_part_in_data_units_and_structure_of_the_composite():
     mean = many.gradient(xs.expand(256, 5, 2)).mean(0)
     model = plant.parts[1].model
     assert torch.allclose(mean, model.predict_gradient(xs), rtol=0.1, atol=0.1 * float(model.predict_gradient(xs).abs().max()))
+
+
+def test_parts_of_one_fitted_model_share_their_draws():
+    # two loads identified once are one unknown system (H_a = H_b): sample s of both is the same H_s, so the variance
+    # of their summed energy is 4 (not 2) times one copy's; another fitted model (a copy) is drawn independently
+    model = learned_load()
+    parts = [LearnedPart(name, m, structure_posterior=None) for name, m in (("a", model), ("b", model), ("c", copy.deepcopy(model)))]
+    samples = Composite(parts).sample(256, seed=0, num_features=256)
+    x = (random_states((4, 2), 6) * 0.3).expand(256, 4, 2)
+    ga, gb, gc = (samples.parts[k].gradient(x) for k in range(3))
+    assert torch.equal(ga, gb) and not torch.allclose(ga, gc)
+    H = [samples.parts[k].evaluate(x) - samples.parts[k].evaluate(torch.zeros_like(x)) for k in range(3)]
+    assert torch.allclose((H[0] + H[1]).var(0), 4 * H[0].var(0), rtol=1e-10, atol=0)
+    ratio = (H[0] + H[2]).var(0) / (H[0].var(0) + H[2].var(0))  # independent: variances add (256 samples: +-0.2)
+    assert bool(((ratio > 0.6) & (ratio < 1.4)).all())
+    assert torch.allclose(samples.evaluate(torch.cat([x, x, x], -1)), H[0].new_zeros(()) + sum(
+        samples.parts[k].evaluate(x) for k in range(3)), rtol=1e-12, atol=1e-12)
+
+
+def test_bands_of_twin_parts_are_calibrated_on_prior_truths():
+    # Monte Carlo against an independent truth: H drawn from the GP prior, derivative data with the model's noise,
+    # the exact posterior; two copies of that one unknown system, coupled by feedback. The composite's band of the
+    # total energy H(x_a) + H(x_b) - 2 H(0) at x_a = x_b covers the truth at the nominal level with shared draws,
+    # and under-covers with independent ones (their errors would average out: a band sqrt 2 too narrow)
+    from phs_torch.bands import quantiles
+    from phs_torch.sampling.fourier import FourierPrior
+
+    structure = PHSStructure(2, J=[[0.0, 1.0], [-1.0, 0.0]], R=torch.diag(torch.tensor([0.0, 0.2], dtype=DT)),
+                             G=[[0.0], [1.0]])
+    A = structure.skew() - structure.dissipation()
+    sf2, ell, sigma = torch.tensor(1.0, dtype=DT), 1.0, 0.3
+    gen = torch.Generator().manual_seed(0)
+    levels = torch.tensor([0.5, 0.8, 0.95], dtype=DT)
+    hits = {"shared": [], "independent": []}
+    for r in range(40):
+        truth = FourierPrior.draw(1, 4096, "random", sf2, torch.full((2,), 1 / ell**2, dtype=DT), gen)
+        X = 3 * torch.rand(12, 2, generator=gen, dtype=DT) - 1.5
+        dx = (A @ truth.gradients_at(X)[0].unsqueeze(-1)).squeeze(-1) + sigma * torch.randn(12, 2, generator=gen, dtype=DT)
+        model = ExactPHSModel(X, dx, copy.deepcopy(structure), noise=torch.full((12, 2), sigma**2, dtype=DT), learn_additional_noise=False)
+        model.covar_module.base_kernel.outputscale = sf2
+        model.covar_module.base_kernel.base_kernel.lengthscale = torch.tensor([ell, ell], dtype=DT)
+        x = 3 * torch.rand(6, 2, generator=gen, dtype=DT) - 1.5
+        origin = torch.zeros(1, 2, dtype=DT)
+        want = 2 * (truth.shared(x)[:, 0] - truth.shared(origin)[:, 0])  # (6,)
+        for rule, other in (("shared", model), ("independent", copy.deepcopy(model))):
+            plant = Composite([LearnedPart("a", model, structure_posterior=None), LearnedPart("b", other, structure_posterior=None)],
+                              [feedback("a.u0", "b.u0")])
+            samples = plant.sample(64, seed=r, num_features=1024)
+            both = torch.cat([x, x], -1).expand(64, 6, 4)
+            got = samples.evaluate(both) - samples.evaluate(torch.zeros_like(both))  # (64, 6)
+            q = quantiles(got, torch.cat([(1 - levels) / 2, (1 + levels) / 2]), dim=0)
+            hits[rule].append((want >= q[:3]) & (want <= q[3:]))  # (3, 6)
+    shared = torch.stack(hits["shared"]).to(DT).mean((0, 2))
+    independent = torch.stack(hits["independent"]).to(DT).mean((0, 2))
+    assert torch.allclose(shared, levels, atol=0.07), (shared, independent)  # 240 correlated points: MC error ~0.03
+    assert bool((independent < shared - 0.05).all()), (shared, independent)  # (Gaussian: 0.37 / 0.64 / 0.83)
 
 
 def test_energy_balance_along_sampled_composite_trajectories():

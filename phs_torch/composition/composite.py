@@ -14,10 +14,14 @@ again a port-Hamiltonian system, with :math:`J_c = J + G K G^\top` skew (K is), 
 Sec. 6; Duindam et al. 2009, Ch. 2). For the feedback of two parts :math:`J_c = [[J_1, -G_1 G_2^\top],
 [G_2 G_1^\top, J_2]]`.
 
-The joint posterior sample s of the composite takes sample s of every learned part (independent draws: the
-parts were learned from their own data) and composes them: S composite systems, each a port-Hamiltonian system
-with its own :math:`H_s = \sum_i H_{i,s}` and exact power balance, integrated together in one batched torchdiffeq
-call by :func:`~phs_torch.bands.sample_rollout`.
+The joint posterior sample s of the composite takes sample s of every learned part and composes them: S
+composite systems, each a port-Hamiltonian system with its own :math:`H_s = \sum_i H_{i,s}` and exact power
+balance, integrated together in one batched torchdiffeq call by :func:`~phs_torch.bands.sample_rollout`. Parts
+learned from their own data have independent posteriors, so their draws are independent. Parts that wrap one
+fitted model (two identical motors identified once) are one unknown system, :math:`H_1 = H_2`: under the
+posterior their errors are the same error, so they share every draw (sample s of each is the same
+:math:`H_s` and J/R draw); independent draws would let the two copies' errors average out and narrow the bands
+of whatever the copies add up to.
 """
 
 from __future__ import annotations
@@ -246,9 +250,19 @@ class Composite(nn.Module):
 
     def sample(self, num_samples: int = 64, seed: int | None = 0, num_features: int = DEFAULT_NUM_FEATURES) -> CompositeSamples:
         """``num_samples`` joint samples: sample s of every part (part i drawn with ``seed + i``: independent
-        draws, reproducible; None: torch's global generator), composed (:class:`CompositeSamples`)."""
+        draws, reproducible; None: torch's global generator), composed (:class:`CompositeSamples`). Parts with the
+        same :attr:`~phs_torch.composition.Part.posterior_key` (one fitted model) share one draw (module doc)."""
         S = check_int(num_samples, "num_samples")
-        parts = [p.samples(S, None if seed is None else seed + i, num_features) for i, p in enumerate(self.part_list)]
+        drawn: dict[Any, SampledPHS] = {}
+        parts = []
+        for i, part in enumerate(self.part_list):
+            key = part.posterior_key
+            if key is not None and key in drawn:
+                parts.append(drawn[key])  # the same fitted model: the same draw
+                continue
+            parts.append(part.samples(S, None if seed is None else seed + i, num_features))
+            if key is not None:
+                drawn[key] = parts[-1]
         return CompositeSamples(parts, self.coupling.clone(), self.free_inputs.clone())
 
     def extra_repr(self) -> str:

@@ -73,6 +73,12 @@ class Part:
     def m(self) -> int:
         return sum(self.ports.values())
 
+    @property
+    def posterior_key(self) -> tuple[int, Any] | None:
+        """What identifies this part's posterior: parts with the same key are one unknown system and share their
+        draws (:meth:`~phs_torch.composition.Composite.sample`); None for a part without uncertainty."""
+        return None
+
     def samples(self, num_samples: int, seed: int | None = None, num_features: int = DEFAULT_NUM_FEATURES) -> SampledPHS:
         raise NotImplementedError
 
@@ -190,6 +196,12 @@ class LearnedPart(Part):
     @property
     def n(self) -> int:
         return self.model.n
+
+    @property
+    def posterior_key(self) -> tuple[int, Any]:
+        """The fitted model (by identity) and the J/R posterior choice: two parts wrapping the same model with the
+        same choice are the same unknown system."""
+        return id(self.model), self.structure_posterior
 
     def samples(self, num_samples: int, seed: int | None = None, num_features: int = DEFAULT_NUM_FEATURES) -> SampledPHS:
         ident = self.identification
