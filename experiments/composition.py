@@ -9,9 +9,12 @@ three initial states under a third voltage, 64 posterior samples each; the bands
 trajectories at 50/80/90/95 %, over all points and over the points inside the region the model's data cover
 (every part's true state within ``DEFAULT_WARN_DISTANCE`` training-state stds of its nearest training state).
 A grey-box variant of the load (known linear spring and inertia as the GP's prior mean, the GP learns the
-hardening residual) is composed as well.
+hardening residual) is composed as well. Where the composite's band width comes from: the composite with one
+learned part at a time (the other known), each learned part alone on held-out trajectories of its own experiment,
+and each part's time-GP noise std against the noise its data were given. The rollout cost of the composite's
+samples against the direct model's (n = 4 both), adaptive and with a fixed step (the same vector-field evaluations).
 
-    python experiments/composition.py --json composition.json      # ~4 min on 1 thread
+    python experiments/composition.py --json composition.json      # ~5 min on 1 thread
 """
 
 from __future__ import annotations
@@ -90,11 +93,14 @@ def part_alone(ident, system, x0, t, u) -> dict:
         "time_gp_noise_std": noise.tolist(), "time_gp_noise_over_given": (noise / given).tolist()}
 
 
-def timed_rollout(samples, x0, t, u, repeats: int = 3) -> tuple[TrajectoryBands, float]:
+def timed_rollout(samples, x0, t, u, repeats: int = 3, **solver) -> tuple[TrajectoryBands, float]:
+    """The bands of ``samples`` and the best of ``repeats`` wall times of their rollout (``solver``: the
+    ``sample_rollout`` solver arguments; default dopri5 at rtol 1e-5, atol 1e-7)."""
+    solver = solver or {"rtol": 1e-5, "atol": 1e-7}
     best = float("inf")
     for _ in range(repeats):
         began = time.perf_counter()
-        bands = sample_rollout(samples, x0, t, u, energy=None, rtol=1e-5, atol=1e-7)
+        bands = sample_rollout(samples, x0, t, u, energy=None, **solver)
         best = min(best, time.perf_counter() - began)
     return bands, best
 
@@ -170,6 +176,10 @@ def main() -> None:
                                          structure_posterior=band_structure_posterior(ident_direct.model, "auto",
                                                                                       ident_direct.structure_posterior))
     _, t_direct = timed_rollout(direct_samples, x0, t_test, test_u)
+    # the same with a fixed step (the same vector-field evaluations for both): the cost of one evaluation
+    fixed = {"method": "rk4", "options": {"step_size": DT / 2}}
+    _, t_composed_fixed = timed_rollout(composed_samples, x0, t_test, test_u, **fixed)
+    _, t_direct_fixed = timed_rollout(direct_samples, x0, t_test, test_u, **fixed)
 
     inside_composed = inside_region(truth, [(ident_motor.model, slice(0, 2)), (ident_load.model, slice(2, 4))])
     inside_direct = inside_region(truth, [(ident_direct.model, slice(0, 4))])
@@ -195,6 +205,8 @@ def main() -> None:
         "truth": {"traj_rmse": float((true_bands.mean - truth).pow(2).mean().sqrt())},
         "parts": [{"name": name} | info for name, info in parts.items()],
         "rollout_seconds": {"composed": t_composed, "direct": t_direct, "ratio": t_composed / t_direct,
+                            "fixed_step": {"composed": t_composed_fixed, "direct": t_direct_fixed,
+                                           "ratio": t_composed_fixed / t_direct_fixed, "method": "rk4", "step": DT / 2},
                             "num_samples": NUM_SAMPLES, "initial_states": x0.shape[0], "times": len(t_test)},
         "energy_balance": {"max_abs_residual": float(balance.abs().max()), "energy_scale": energy_scale},
     }
@@ -217,7 +229,9 @@ def main() -> None:
         if "time_gp_noise_std" in p:
             print(f"{p['name']}: time-GP noise std / the data's noise std = "
                   + ", ".join(f"{v:.1f}" for v in p["time_gp_noise_over_given"]))
-    print(f"rollout of {NUM_SAMPLES} samples: composite / direct = {out['rollout_seconds']['ratio']:.2f}")
+    seconds = out["rollout_seconds"]
+    print(f"rollout of {NUM_SAMPLES} samples, composite / direct: {seconds['ratio']:.2f} (dopri5), "
+          f"{seconds['fixed_step']['ratio']:.2f} (rk4, the same evaluations)")
     if args.json:
         with open(args.json, "w") as fh:
             fh.write(text + "\n")

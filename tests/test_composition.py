@@ -2,7 +2,8 @@
 
 The composite of known systems against the hand-written coupled system (feedback and junctions), the skew J and
 PSD R of composites of sampled parts, the energy balance of sampled composite trajectories, learned parts in the
-data's units against their model's predictions, and the errors for bad ports.
+data's units against their model's predictions, parts of one fitted model sharing their draws (Monte Carlo
+coverage on Hamiltonians drawn from the GP prior), and the errors for bad ports.
 """
 
 from __future__ import annotations
@@ -189,24 +190,24 @@ def test_bands_of_twin_parts_are_calibrated_on_prior_truths():
     gen = torch.Generator().manual_seed(0)
     levels = torch.tensor([0.5, 0.8, 0.95], dtype=DT)
     hits = {"shared": [], "independent": []}
-    for r in range(40):
+    for r in range(30):
         truth = FourierPrior.draw(1, 4096, "random", sf2, torch.full((2,), 1 / ell**2, dtype=DT), gen)
         X = 3 * torch.rand(12, 2, generator=gen, dtype=DT) - 1.5
         dx = (A @ truth.gradients_at(X)[0].unsqueeze(-1)).squeeze(-1) + sigma * torch.randn(12, 2, generator=gen, dtype=DT)
         model = ExactPHSModel(X, dx, copy.deepcopy(structure), noise=torch.full((12, 2), sigma**2, dtype=DT), learn_additional_noise=False)
         model.covar_module.base_kernel.outputscale = sf2
         model.covar_module.base_kernel.base_kernel.lengthscale = torch.tensor([ell, ell], dtype=DT)
-        x = 3 * torch.rand(6, 2, generator=gen, dtype=DT) - 1.5
+        x = 3 * torch.rand(8, 2, generator=gen, dtype=DT) - 1.5
         origin = torch.zeros(1, 2, dtype=DT)
-        want = 2 * (truth.shared(x)[:, 0] - truth.shared(origin)[:, 0])  # (6,)
+        want = 2 * (truth.shared(x)[:, 0] - truth.shared(origin)[:, 0])  # (8,)
         for rule, other in (("shared", model), ("independent", copy.deepcopy(model))):
             plant = Composite([LearnedPart("a", model, structure_posterior=None), LearnedPart("b", other, structure_posterior=None)],
                               [feedback("a.u0", "b.u0")])
             samples = plant.sample(64, seed=r, num_features=1024)
-            both = torch.cat([x, x], -1).expand(64, 6, 4)
-            got = samples.evaluate(both) - samples.evaluate(torch.zeros_like(both))  # (64, 6)
+            both = torch.cat([x, x], -1).expand(64, 8, 4)
+            got = samples.evaluate(both) - samples.evaluate(torch.zeros_like(both))  # (64, 8)
             q = quantiles(got, torch.cat([(1 - levels) / 2, (1 + levels) / 2]), dim=0)
-            hits[rule].append((want >= q[:3]) & (want <= q[3:]))  # (3, 6)
+            hits[rule].append((want >= q[:3]) & (want <= q[3:]))  # (3, 8)
     shared = torch.stack(hits["shared"]).to(DT).mean((0, 2))
     independent = torch.stack(hits["independent"]).to(DT).mean((0, 2))
     assert torch.allclose(shared, levels, atol=0.07), (shared, independent)  # 240 correlated points: MC error ~0.03
