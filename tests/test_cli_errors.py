@@ -62,6 +62,8 @@ def files(tmp_path_factory, fitted_run, magnet_file) -> dict[str, str]:
     out["format2"] = _variant(source, tmp / "format2.ckpt", payload={"format": 2})
     out["evil_class"] = _variant(source, tmp / "evil_class.ckpt", payload={"class_path": EVIL})
     out["evil_hparams"] = _variant(source, tmp / "evil_hparams.ckpt", hparams={"_class_path": EVIL})
+    out["bad_hparam"] = _variant(source, tmp / "bad_hparam.ckpt", hparams={"max_iter": "abc"})
+    out["extra_hparam"] = _variant(source, tmp / "extra_hparam.ckpt", hparams={"max_iters": 30})
     nophs = dict(source)
     nophs.pop("phs_torch")
     torch.save(nophs, tmp / "nophs.ckpt")
@@ -156,6 +158,8 @@ CASES = [
     ("rollout out suffix", ["rollout", "--ckpt_path", "{ckpt}", "--x0", "[-3, 0]", "--out", "r.txt"], "out: must end in .npz"),
     ("rollout threads env", [*ROLL, "--x0", "[-3, 0]", "ENV:PHS_TORCH_NUM_THREADS=two"],
      "PHS_TORCH_NUM_THREADS: must be a positive int"),
+    ("rollout ckpt unknown hparam", [*ROLL, "--ckpt_path", "{extra_hparam}", "--x0", "[-3, 0]"],
+     "extra_hparam.ckpt is damaged: its hyperparameter(s) ['max_iters'] are not arguments of ExactPHSLightningModule"),
     # simulate
     ("simulate input missing", [*SIM, "--input", "nothing.npz"], "input: file not found: nothing.npz"),
     ("simulate input not npz", [*SIM, "--input", "{in_text}"], "not an .npz archive"),
@@ -214,6 +218,22 @@ def test_checkpoint_naming_another_module_imports_nothing(files):
         with pytest.raises(CheckpointError, match="Python objects"):
             load_phs_checkpoint(files[name])
     assert not os.path.exists(files["marker"])
+
+
+def test_hyperparameters_that_do_not_parse_give_one_line_naming_file_and_key(files, tmp_path, monkeypatch, capsys):
+    """LightningCLI's instantiator parses a checkpoint's hyperparameters with jsonargparse when the model is
+    built: a value of the wrong type is one line naming the checkpoint and the key, not jsonargparse's trace."""
+    monkeypatch.chdir(tmp_path)
+    message = "bad_hparam.ckpt is damaged: its hyperparameter `max_iter` does not parse (expected int, got 'abc')"
+    with pytest.raises(CheckpointError) as info:
+        load_phs_checkpoint(files["bad_hparam"])
+    assert message in str(info.value) and "\n" not in str(info.value)
+    with pytest.raises(SystemExit) as exit_info:
+        run_cli(["rollout", "--ckpt_path", files["bad_hparam"], "--x0", "[-3, 0]", "--t_end", "1", "--plot", "false",
+                 "--progress", "false", "--out", "r.npz"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and message in err and "Traceback" not in err and "Parser key" not in err
+    assert not (tmp_path / "r.npz").exists()
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")

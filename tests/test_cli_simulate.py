@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -26,7 +28,7 @@ def test_simulate_mean_is_the_module_rollout_with_the_recorded_input(fitted_run,
              "--out", str(tmp_path / "out.npz"), "--progress", "false"])
     out = np.load(tmp_path / "out.npz")
     assert set(out.files) >= {"t", "mean", "lower", "upper", "samples"} and "truth" not in out.files
-    assert out["t"].shape == (41,) and out["mean"].shape == (41, 2) and out["samples"].shape == (0, 41, 2)
+    assert out["t"].shape == (41,) and out["mean"].shape == (41, 2) and out["samples"].shape == (41, 0, 2)
     np.testing.assert_array_equal(out["t"], T)
     np.testing.assert_array_equal(out["lower"], out["mean"])  # S = 0: the band is the mean
     np.testing.assert_array_equal(out["upper"], out["mean"])
@@ -46,11 +48,11 @@ def test_simulate_samples_default_x0_and_option_x0(fitted_run, tmp_path):
     run_cli(["simulate", "--ckpt_path", str(ckpt), "--input", str(tmp_path / "in.npz"), "--num_samples", "6", "--seed", "2",
              "--out", str(tmp_path / "s.npz"), "--plot", "false", "--progress", "false"])
     out = np.load(tmp_path / "s.npz")
-    assert out["samples"].shape == (6, 41, 2) and out["lower"].shape == (41, 2)
+    assert out["samples"].shape == (41, 6, 2) and out["lower"].shape == (41, 2)  # (T, S, n), as rollout's
     np.testing.assert_array_equal(out["x0"], [0.0, 0.0])
-    np.testing.assert_array_equal(out["samples"][:, 0], np.zeros((6, 2)))
-    np.testing.assert_allclose(out["lower"], np.quantile(out["samples"], 0.025, axis=0, method="weibull"), rtol=0, atol=1e-12)
-    np.testing.assert_allclose(out["upper"], np.quantile(out["samples"], 0.975, axis=0, method="weibull"), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(out["samples"][0], np.zeros((6, 2)))
+    np.testing.assert_allclose(out["lower"], np.quantile(out["samples"], 0.025, axis=1, method="weibull"), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out["upper"], np.quantile(out["samples"], 0.975, axis=1, method="weibull"), rtol=0, atol=1e-12)
     assert (out["upper"] - out["lower"])[-1].min() > 0
     # the default interpolation is RecordedInput's own
     module = load_phs_checkpoint(ckpt)
@@ -84,3 +86,38 @@ def test_simulate_a_model_without_input(tmp_path, monkeypatch):
     np.savez(tmp_path / "tu.npz", t=T, u=U)
     with pytest.raises(SystemExit):
         run_cli(["simulate", "--ckpt_path", str(ckpt), "--input", "tu.npz", "--out", "x.npz"])
+
+
+def test_an_input_far_outside_the_training_inputs_is_flagged(fitted_run, magnet_file, tmp_path, capsys):
+    """A recorded input 1e8 x the training inputs' amplitude (or a constant ``--u`` far outside them) is simulated
+    with a warning naming the input and the training range, repeated after the output line and kept in the .npz;
+    an input inside the range gives none."""
+    from phs_torch.cli.simulate import simulate_checkpoint
+
+    ckpt = run_checkpoint(fitted_run)
+    train_u = np.load(magnet_file)["u"]
+    low, high = float(train_u.min()), float(train_u.max())
+    np.savez(tmp_path / "huge.npz", t=T, u=1e8 * U)
+    with pytest.warns(UserWarning, match=rf"input {tmp_path / 'huge.npz'}: input u1 reaches 3e\+07 in magnitude, .* x the "
+                      rf"half-width of the training inputs' range \[{low:.4g}, {high:.4g}\] from its centre: there the "
+                      "response is the GP prior's extrapolation"):
+        out = simulate_checkpoint(str(ckpt), str(tmp_path / "huge.npz"), method="rk4")
+    assert "input u1 reaches" in str(out["input_warning"])
+    run_cli(["simulate", "--ckpt_path", str(ckpt), "--input", str(tmp_path / "huge.npz"), "--method", "rk4",
+             "--out", str(tmp_path / "huge_out.npz"), "--plot", "false", "--progress", "false"])
+    printed = capsys.readouterr().out.splitlines()
+    assert printed[-2].startswith("[phs_torch] simulation written to") and printed[-1].startswith("[phs_torch] warning: input")
+    assert "input u1 reaches" in str(np.load(tmp_path / "huge_out.npz")["input_warning"])
+    # inside the training inputs' range (scaled to 90 % of it about its centre): no warning
+    centre, half = (low + high) / 2, (high - low) / 2
+    np.savez(tmp_path / "inside.npz", t=T, u=centre + 0.9 * half * np.sin(2.0 * T))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        out = simulate_checkpoint(str(ckpt), str(tmp_path / "inside.npz"), method="rk4")
+    assert str(out["input_warning"]) == ""
+    # rollout's constant input: the same check
+    from phs_torch.cli.rollout import rollout_checkpoint
+
+    with pytest.warns(UserWarning, match=r"u: input u1 reaches 5e\+06 in magnitude"):
+        out = rollout_checkpoint(str(ckpt), [1.0, 0.0], t_end=0.2, dt=0.1, u=[5e6], method="rk4")
+    assert "input u1" in str(out["input_warning"])

@@ -23,7 +23,7 @@ docs/composition.md)::
 ``known`` names a function ``module:function`` returning a :class:`~phs_torch.systems.KnownPHS`; ``identification``
 a file of ``phs-torch identify`` (:func:`~phs_torch.training.load_identification`), ``checkpoint`` one of
 ``phs-torch fit``. The output ``.npz`` holds ``t (T,)``, ``mean``, ``lower``, ``upper`` (the 95 % band) ``(T, n)``,
-``samples (S, T, n)``, ``state_names``, ``ports`` and ``energy_residual`` (the largest energy-balance residual of
+``samples (T, S, n)``, ``state_names``, ``ports`` and ``energy_residual`` (the largest energy-balance residual of
 the samples, :func:`~phs_torch.composition.energy_balance`).
 """
 
@@ -174,7 +174,7 @@ def main(argv: list[str] | None = None) -> Path:
     out = Path(args.out or spec.get("out") or "composite.npz")
     lower, upper = bands.band(level)
     np.savez(out, t=t.numpy(), mean=bands.mean[:, 0].numpy(), lower=lower[:, 0].numpy(), upper=upper[:, 0].numpy(),
-             samples=bands.trajectories[:, :, 0].movedim(1, 0).numpy(), state_names=np.array(plant.state_names()),
+             samples=bands.trajectories[:, :, 0].numpy(), state_names=np.array(plant.state_names()),
              ports=np.array(list(plant.ports)), level=level, energy_residual=float(residual.abs().max()))
     print(f"wrote {out}: {len(t)} times, {samples.num_samples} samples, states {plant.state_names()}, inputs "
           f"{list(plant.ports)}; largest energy-balance residual {float(residual.abs().max()):.2e}")

@@ -201,7 +201,10 @@ def inspect_identification(path: str | Path, archive: dict[str, Any] | None = No
         candidate = get_case(source, "source (of the identification)")
         system = candidate.system()
         case = candidate if (system.n, system.structure.m) == (saved["n"], saved["m"]) else None
-    return CheckpointInfo(str(path), saved["n"], saved["m"], True, case, identification=True)
+    train_u = (archive.get("payload") or {}).get("train_u")  # in the data's units (the standardisation keeps u)
+    input_range = None if train_u is None or not saved["m"] else (train_u.amin(0).to(torch.float64),
+                                                                   train_u.amax(0).to(torch.float64))
+    return CheckpointInfo(str(path), saved["n"], saved["m"], True, case, identification=True, input_range=input_range)
 
 
 def inspect_model_file(path: str | Path) -> CheckpointInfo:

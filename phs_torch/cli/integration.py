@@ -28,6 +28,7 @@ from ..lightning import (
     ExactPHSLightningModule,
     PHSLightningModule,
     TimeBar,
+    check_hyperparameter_names,
     checkpoint_class,
     read_checkpoint,
 )
@@ -37,7 +38,7 @@ from ..structure import build_structure
 from ..systems import MEASURED, KnownCase, get_case
 from .outputs import write_atomically
 
-__all__ = ["CheckpointInfo", "Integrated", "check_output_paths", "check_posterior", "inspect_checkpoint",
+__all__ = ["CheckpointInfo", "INPUT_RANGE_FACTOR", "Integrated", "check_input_range", "check_output_paths", "check_posterior", "inspect_checkpoint",
            "integrate", "sample_options", "true_trajectory", "write_outputs"]
 
 
@@ -47,7 +48,9 @@ class CheckpointInfo:
     its data were simulated from (None for a user's file) and, for a model trained in the standardised
     units of second-order data, those units (states, times and inputs are converted at the boundary:
     the user's x0, t, u and the outputs are in the data's units, state ``(q, q')``). ``identification``: the
-    file is an identification (``phs-torch identify``), whose model works in the data's units itself."""
+    file is an identification (``phs-torch identify``), whose model works in the data's units itself.
+    ``input_range``: the training inputs' lowest and highest value per channel ``(m,)`` in the model's units
+    (None when the file does not record them)."""
 
     path: str
     n: int
@@ -56,6 +59,7 @@ class CheckpointInfo:
     case: KnownCase | None
     units: SecondOrderUnits | None = None
     identification: bool = False
+    input_range: tuple[Tensor, Tensor] | None = None  # the training inputs' (low, high) per channel, model units
 
     def labels(self) -> list[str]:
         """The states' axis labels: the known system's names and units, ``q1.., q1'..`` for second-order
@@ -96,6 +100,7 @@ def inspect_checkpoint(path: str) -> CheckpointInfo:
     """The :class:`CheckpointInfo` of the checkpoint at ``path`` (a CheckpointError if it is none)."""
     checkpoint = read_checkpoint(path)
     cls = checkpoint_class(checkpoint, path)
+    check_hyperparameter_names(checkpoint, cls, path)
     hparams = checkpoint.get("hyper_parameters") or {}
     if "structure" not in hparams:
         raise ConfigError(f"ckpt_path: {path} is damaged: its hyperparameters hold no structure spec")
@@ -105,9 +110,48 @@ def inspect_checkpoint(path: str) -> CheckpointInfo:
     if data.get("path") is None and data.get("source") is not None and data["source"] not in MEASURED:
         candidate = get_case(data["source"], "data.source (of the checkpoint)")
         case = candidate if candidate.system().structure.m == structure.m and candidate.system().n == structure.n else None
-    units = (checkpoint.get(CHECKPOINT_KEY) or {}).get("units")
-    units = None if units is None else SecondOrderUnits.from_dict(units)
-    return CheckpointInfo(str(path), structure.n, structure.m, issubclass(cls, ExactPHSLightningModule), case, units)
+    payload = checkpoint.get(CHECKPOINT_KEY) or {}
+    units = None if payload.get("units") is None else SecondOrderUnits.from_dict(payload["units"])
+    recorded = payload.get("input_range")
+    input_range = None
+    if isinstance(recorded, dict) and structure.m:
+        input_range = (torch.as_tensor(recorded["low"], dtype=torch.float64),
+                       torch.as_tensor(recorded["high"], dtype=torch.float64))
+    return CheckpointInfo(str(path), structure.n, structure.m, issubclass(cls, ExactPHSLightningModule), case, units,
+                          input_range=input_range)
+
+
+#: how far (in half-widths of the training inputs' range, from its centre) an input may reach before it is flagged
+INPUT_RANGE_FACTOR = 2.0
+
+
+def check_input_range(info: CheckpointInfo, u: Tensor, what: str, factor: float = INPUT_RANGE_FACTOR) -> str | None:
+    """Warn when the input ``u (T, m)`` (or ``(m,)``, in the data's units) leaves the training inputs' range by
+    more than ``factor``: per channel c, with the range's centre :math:`\bar u_c` and half-width :math:`w_c`,
+    :math:`\max_t |u_c(t) - \bar u_c| > factor \cdot w_c` (the ratio is the same in the data's and the model's
+    units, which differ by an affine map per channel). There the model's response is the GP prior's
+    extrapolation of H and of the input's effect. Returns the warning's text (None when inside or not known)."""
+    if info.input_range is None:
+        return None
+    low, high = info.input_range
+    values = info.model_inputs(u.reshape(-1, info.m).to(low))
+    centre, half = (low + high) / 2, (high - low) / 2
+    reach = (values - centre).abs().amax(0)  # (m,)
+    outside = reach > factor * half + 1e-12 * (1 + centre.abs())
+    if not bool(outside.any()):
+        return None
+    c = int(torch.nonzero(outside)[0])
+    ratio = float(reach[c] / half[c]) if float(half[c]) > 0 else float("inf")
+    data_low, data_high = low, high
+    if info.units is not None:  # back to the data's units: u = u_0 + sigma_u * u_model
+        scale, offset = (torch.as_tensor(v, dtype=low.dtype) for v in (info.units.input_scale, info.units.input_offset))
+        data_low, data_high = offset + scale * low, offset + scale * high
+    text = (f"{what}: input u{c + 1} reaches {float(u.reshape(-1, info.m)[:, c].abs().max()):.4g} in magnitude, "
+            f"{ratio:.3g} x the half-width of the training inputs' range [{float(data_low[c]):.4g}, "
+            f"{float(data_high[c]):.4g}] from its centre: there the response is the GP prior's extrapolation, not "
+            "learned from data")
+    warnings.warn(text, UserWarning, stacklevel=2)
+    return text
 
 
 def check_posterior(structure_posterior: str, info: CheckpointInfo) -> None:
@@ -236,6 +280,9 @@ def write_outputs(
     write_atomically(out, lambda tmp: np.savez(tmp, **{k: np.asarray(v) for k, v in arrays.items()}))
     shapes = ", ".join(f"{k} {tuple(np.shape(arrays[k]))}" for k in ("t", "mean", "samples"))
     print(f"[phs_torch] {what} written to {out}: {shapes}", flush=True)
+    flagged = str(arrays.get("input_warning", ""))
+    if flagged:  # (warned when it was found; said again here, where the user reads the result)
+        print(f"[phs_torch] warning: {flagged}", flush=True)
     if plot:
         try:
             import matplotlib  # optional dependency (extra `plot`)

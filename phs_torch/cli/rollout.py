@@ -13,7 +13,9 @@ The ``.npz`` holds
 * ``lower``, ``upper`` ``(T, n)``: the pointwise ``(1 - level) / 2`` and ``(1 + level) / 2``
   quantiles over the sampled trajectories (equal to ``mean`` when ``num_samples`` is 0);
 * ``samples`` ``(T, S, n)``: the sampled trajectories (S = ``num_samples``; ``(T, 0, n)`` for 0);
-* ``x0``, ``level``, ``num_samples``.
+* ``x0``, ``level``, ``num_samples``;
+* ``input_warning``: empty, or the warning given when ``--u`` leaves the training inputs' range
+  (:func:`~phs_torch.cli.integration.check_input_range`).
 
 With several initial states (``--x0 "[[-3, 0], [2, 1]]"``, B of them) a ``(B,)`` axis follows the
 sample axis: ``mean (T, B, n)``, ``samples (T, S, B, n)``. The PNG shows the first initial state,
@@ -35,7 +37,7 @@ from ..errors import ConfigError
 from ..lightning import load_phs_checkpoint
 from .checks import check_device, check_grid, check_memory, check_sampling, check_solver, check_states
 from .identify import inspect_model_file, rollout_identification
-from .integration import check_posterior, integrate, sample_options, true_trajectory, write_outputs
+from .integration import check_input_range, check_posterior, integrate, sample_options, true_trajectory, write_outputs
 from .options import build_parser, claimed, parse_command
 
 __all__ = ["main", "rollout_checkpoint"]
@@ -71,7 +73,8 @@ def _prepare(ckpt_path: str, x0: Any, t_end: float, dt: float, t_start: float, u
         if u_t.shape != (info.m,) or not bool(torch.isfinite(u_t).all()):
             raise ConfigError(f"u: must be {info.m} finite number(s), one per input of this model (m = {info.m}); got {u!r}")
     check_memory(points, 1 if x0_t.dim() == 1 else x0_t.shape[0], info.n, num_samples, dev)
-    return {"solver": solver, "device": dev, "info": info, "x0": x0_t, "u": u_t}
+    outside = None if u_t is None else check_input_range(info, u_t, "u")
+    return {"solver": solver, "device": dev, "info": info, "x0": x0_t, "u": u_t, "input_warning": outside}
 
 
 def rollout_checkpoint(
@@ -120,6 +123,7 @@ def rollout_checkpoint(
         "x0": checked["x0"].numpy(),
         "level": np.asarray(level),
         "num_samples": np.asarray(num_samples),
+        "input_warning": np.asarray(checked["input_warning"] or ""),
     }
     if truth is not None:
         arrays["truth"] = truth.numpy()

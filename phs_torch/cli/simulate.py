@@ -15,9 +15,13 @@ its last value. The output ``.npz`` holds
 * ``mean (T, n)``: the posterior-mean model's response;
 * ``lower``, ``upper`` ``(T, n)``: the central ``level`` band (95 %) of the sampled responses
   (equal to ``mean`` for ``--num_samples 0``);
-* ``samples (S, T, n)``: the sampled responses;
+* ``samples (T, S, n)``: the sampled responses (time first, as ``rollout`` and
+  :func:`phs_torch.bands.sample_rollout` hold them; ``(T, 0, n)`` for 0 samples);
 * ``x0 (n,)``, ``level``, ``num_samples``, ``interpolation``, and ``truth (T, n)`` when the
-  checkpoint's data were simulated from a known system.
+  checkpoint's data were simulated from a known system;
+* ``input_warning``: empty, or the warning given when the input leaves the training inputs' range by more than
+  :data:`~phs_torch.cli.integration.INPUT_RANGE_FACTOR` (:func:`~phs_torch.cli.integration.check_input_range`):
+  there the response is the prior's extrapolation.
 
 For a model trained on position-only data (``data.order: 2``) the state is ``(q, q')`` in the data's
 units (state 0 is the measured position), whatever units the model was trained in: ``t``, ``u``,
@@ -42,6 +46,7 @@ from ..trajectories import read_npz_file
 from .identify import inspect_model_file, rollout_identification
 from .integration import (
     CheckpointInfo,
+    check_input_range,
     check_posterior,
     integrate,
     sample_options,
@@ -143,8 +148,10 @@ def simulate_checkpoint(
     check_memory(t.shape[0], 1, info.n, num_samples, dev, what=f"input {input}")
     kwargs = {} if interpolation is None else {"interpolation": interpolation}
     u = model_u = None
+    outside = None
     if info.m:
         recorded = torch.as_tensor(arrays["u"], dtype=torch.float64)
+        outside = check_input_range(info, recorded, f"input {input}")
         u = RecordedInput(t, recorded, **kwargs)
         # a model trained in standardised units sees the input in them: its time and values converted
         model_u = u if info.units is None else RecordedInput(info.model_time(t), info.model_inputs(recorded), **kwargs)
@@ -162,11 +169,12 @@ def simulate_checkpoint(
         "mean": info.data_states(result.mean).cpu().numpy(),
         "lower": info.data_states(result.lower).cpu().numpy(),
         "upper": info.data_states(result.upper).cpu().numpy(),
-        "samples": info.data_states(result.samples.movedim(1, 0)).cpu().numpy(),  # (S, T, n)
+        "samples": info.data_states(result.samples).cpu().numpy(),  # (T, S, n)
         "x0": start.numpy(),
         "level": np.asarray(level),
         "num_samples": np.asarray(num_samples),
         "interpolation": np.asarray(u.interpolation if u is not None else "none"),
+        "input_warning": np.asarray(outside or ""),
     }
     truth = true_trajectory(info, start, t, u)
     if truth is not None:
@@ -179,14 +187,13 @@ def main(argv: list[str] | None = None) -> Path:
     parser = build_parser(
         "phs-torch simulate",
         "Drive a checkpoint's learned system with a recorded input signal (an .npz with t and u) and write its response "
-        "(.npz with t, mean, lower, upper, samples (S, T, n)) and a PNG.",
+        "(.npz with t, mean, lower, upper, samples (T, S, n)) and a PNG.",
         _OWN,
         "simulation.npz",
     )
     options, outputs = parse_command(parser, argv)
     with claimed(outputs):
         arrays = simulate_checkpoint(**options)
-        plotted = {**arrays, "samples": np.moveaxis(arrays["samples"], 0, 1)}
-        return write_outputs(arrays, plotted, outputs["out"], outputs["png"], plot=outputs["plot"],
+        return write_outputs(arrays, arrays, outputs["out"], outputs["png"], plot=outputs["plot"],
                              info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="simulation",
                              title=f"response to {Path(options['input']).name} from x(0) = {arrays['x0'].tolist()}")

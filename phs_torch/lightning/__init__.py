@@ -20,7 +20,14 @@ The ``phs-torch`` command is :mod:`phs_torch.cli`.
 
 from .base import CHECKPOINT_KEY, PHSLightningModule
 from .callbacks import KnownSystemMetrics, known_system_metrics
-from .checkpoint import CheckpointError, checkpoint_class, load_phs_checkpoint, read_checkpoint, register_checkpoint_class
+from .checkpoint import (
+    CheckpointError,
+    check_hyperparameter_names,
+    checkpoint_class,
+    load_phs_checkpoint,
+    read_checkpoint,
+    register_checkpoint_class,
+)
 from .datamodule import PHSDataModule, PHSPointDataset
 from .entries import LearnedEntry, learned_entries
 from .exact import ExactPHSLightningModule
@@ -51,6 +58,7 @@ __all__ = [
     "TimeBar",
     "VariationalPHSLightningModule",
     "allocate_version",
+    "check_hyperparameter_names",
     "checkpoint_class",
     "fit_summary",
     "is_rank_zero_process",

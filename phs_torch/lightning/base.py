@@ -67,6 +67,9 @@ class PHSLightningModule(pl.LightningModule):
         self._pending_initial_fit: PHSData | None = None  # see setup / on_fit_start
         self._recipe_state: dict[str, Any] | None = None  # the one recipe's problem, pre-fit Jacobian and values
         self.fit_warnings: list[str] = []
+        # the training inputs' per-channel range ``{"low": (m,), "high": (m,)}`` in the model's units, kept in the
+        # checkpoint so that a command driving the model can say when an input leaves it (None: no input)
+        self.input_range: dict[str, list[float]] | None = None
 
     # ------------------------------------------------------------------ subclass API
     def build_model(self, data: PHSData) -> nn.Module:
@@ -142,6 +145,7 @@ class PHSLightningModule(pl.LightningModule):
         if not isinstance(data, PHSData):
             raise TypeError(f"`data` must be a PHSData (from phs_torch.prepare_data); got {type(data).__name__}")
         self.check_data_dimensions(data.x.shape[1], 0 if data.u is None else data.u.shape[1])
+        self.input_range = None if data.u is None else {"low": data.u.amin(0).tolist(), "high": data.u.amax(0).tolist()}
         self.model = self.build_model(data)
 
     def setup(self, stage: str) -> None:
@@ -183,6 +187,7 @@ class PHSLightningModule(pl.LightningModule):
         checkpoint[CHECKPOINT_KEY] = {
             "format": CHECKPOINT_FORMAT,
             "class_path": f"{cls.__module__}.{cls.__qualname__}",
+            "input_range": self.input_range,
             **self.checkpoint_payload(),
         }
 
@@ -195,6 +200,7 @@ class PHSLightningModule(pl.LightningModule):
             raise ConfigError(f"ckpt_path: unsupported {CHECKPOINT_KEY} checkpoint format {payload.get('format')!r} "
                               f"(this version reads format {CHECKPOINT_FORMAT})")
         self._pending_initial_fit = None  # the checkpoint's state replaces any initial fit
+        self.input_range = payload.get("input_range")
         self.restore_model(payload)
 
     # ------------------------------------------------------------------ shared prediction interface

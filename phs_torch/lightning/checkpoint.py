@@ -10,6 +10,9 @@ read with ``torch.load(weights_only=True)`` (no pickled objects run), and only w
 
 from __future__ import annotations
 
+import argparse
+import inspect
+import re
 import sys
 import zipfile
 from pathlib import Path
@@ -23,7 +26,7 @@ from .base import CHECKPOINT_FORMAT, CHECKPOINT_KEY, PHSLightningModule
 from .exact import ExactPHSLightningModule
 from .variational import VariationalPHSLightningModule
 
-__all__ = ["CheckpointError", "checkpoint_class", "load_phs_checkpoint", "read_checkpoint", "register_checkpoint_class"]
+__all__ = ["CheckpointError", "check_hyperparameter_names", "checkpoint_class", "load_phs_checkpoint", "read_checkpoint", "register_checkpoint_class"]
 
 
 class CheckpointError(ConfigError):
@@ -111,16 +114,45 @@ def checkpoint_class(checkpoint: dict[str, Any], path: str | Path) -> type[PHSLi
     return cls
 
 
+def check_hyperparameter_names(checkpoint: dict[str, Any], cls: type[PHSLightningModule], path: str | Path) -> None:
+    """Refuse hyperparameters that ``cls`` does not take (LightningCLI's instantiator would drop them unread):
+    the checkpoint was written by another version of the class, or edited."""
+    hparams = checkpoint.get("hyper_parameters")
+    if not isinstance(hparams, dict):
+        return
+    accepted = set(inspect.signature(cls.__init__).parameters) - {"self"}
+    unknown = sorted(str(key) for key in hparams if not str(key).startswith("_") and key not in accepted)
+    if unknown:
+        raise CheckpointError(f"ckpt_path: {path} is damaged: its hyperparameter(s) {unknown} are not arguments of "
+                              f"{cls.__name__} (it takes {sorted(accepted)})")
+
+
+def hyperparameter_parse_failure(err: argparse.ArgumentError) -> str:
+    """jsonargparse's message for a hyperparameter that does not parse (``Parser key "module.max_iter":
+    Expected a <class 'int'>. Got value: abc``) as one clause naming the key and what was expected."""
+    text = " ".join(str(err).split())
+    key = re.search(r'key "(?:[^".]+\.)?([^"]+)"', text)
+    expected = re.search(r"Expected a (?:<class ')?(.+?)(?:'>)?\. Got value: (.*?)(?: - |$)", text)
+    if key is None:
+        return f"its hyperparameters do not parse ({text[:200]})"
+    what = f"expected {expected.group(1)}, got {expected.group(2)!r}" if expected else text.split(":", 1)[-1].strip()[:200]
+    return f"its hyperparameter `{key.group(1)}` does not parse ({what})"
+
+
 def load_phs_checkpoint(path: str | Path, map_location: Any = "cpu", **kwargs: Any) -> PHSLightningModule:
     """Load a phs_torch checkpoint (its class read from the checkpoint, resolved by the allowlist).
 
     The module comes back in float64 and eval mode, predicting what it predicted when saved.
     """
-    cls = checkpoint_class(read_checkpoint(path, map_location), path)
+    checkpoint = read_checkpoint(path, map_location)
+    cls = checkpoint_class(checkpoint, path)
+    check_hyperparameter_names(checkpoint, cls, path)
     try:
         module = cls.load_from_checkpoint(path, map_location=map_location, weights_only=True, **kwargs)
     except ConfigError:
         raise
+    except argparse.ArgumentError as err:  # LightningCLI's instantiator parses the hyperparameters with jsonargparse
+        raise CheckpointError(f"ckpt_path: {path} is damaged: {hyperparameter_parse_failure(err)}") from None
     except (RuntimeError, KeyError, ValueError, TypeError, AttributeError) as err:
         raise CheckpointError(f"ckpt_path: {path} is damaged: its content does not rebuild a {cls.__name__} "
                               f"({load_failure_reason(err)})") from None
