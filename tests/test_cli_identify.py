@@ -4,7 +4,10 @@ equal to the library's, and bad configs refused with one line naming the option.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import re
 
 import numpy as np
 import pytest
@@ -21,8 +24,24 @@ torch.set_num_threads(1)
 @pytest.fixture(scope="module")
 def identified(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("identify")
-    ident = run_cli(["identify", "--config", "magnet_identify", "--out", str(tmp / "magnet.pt"), "--num_threads", "1"])
+    with contextlib.redirect_stdout(io.StringIO()) as printed:
+        ident = run_cli(["identify", "--config", "magnet_identify", "--out", str(tmp / "magnet.pt"), "--num_threads", "1"])
+    (tmp / "printed.txt").write_text(printed.getvalue())
     return tmp, ident
+
+
+def test_identify_prints_a_line_per_stage_while_it_fits(identified):
+    """As ``fit``, ``identify`` says what it is doing: one line per stage of the recipe, in order, with its seconds,
+    before the learned entries; the final fit's evaluation count and loss are the identification's own."""
+    tmp, ident = identified
+    lines = (tmp / "printed.txt").read_text().splitlines()
+    stages = [line for line in lines if re.fullmatch(r"\[phs_torch\] .* \(\d+\.\d s\)", line)]
+    assert [s.split(":")[0] for s in stages] == [
+        "[phs_torch] derivatives and their error model", "[phs_torch] start of the learnable entries",
+        f"[phs_torch] coarse fit on {min(150, ident.estimate.x.shape[0])} points", "[phs_torch] marginal-likelihood fit on all "
+        f"{ident.estimate.x.shape[0]} points"], lines
+    assert f"loss {ident.info['loss']:.6g}" in stages[-1]
+    assert lines.index(stages[0]) > 0 and lines.index(stages[-1]) < next(i for i, l in enumerate(lines) if l.startswith("learned"))
 
 
 def test_identify_learns_the_magnet_damping_and_writes_its_file(identified):

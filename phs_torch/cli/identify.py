@@ -52,7 +52,7 @@ __all__ = ["IDENTIFY_OPTIONS", "identify_from_config", "inspect_identification",
 #: identify()'s keyword arguments a config may set (``options:``), with their defaults
 IDENTIFY_OPTIONS: dict[str, Any] = {
     name: p.default for name, p in inspect.signature(identify).parameters.items()
-    if p.kind is inspect.Parameter.KEYWORD_ONLY and name not in ("dx", "dx_var")  # (those come with the data)
+    if p.kind is inspect.Parameter.KEYWORD_ONLY and name not in ("dx", "dx_var", "progress")  # (data; the command's)
 }
 
 
@@ -143,7 +143,8 @@ def _identify(structure: dict[str, Any], data: dict[str, Any], kwargs: dict[str,
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # identify's warnings are kept in ident.warnings and printed below
         try:
-            ident = identify(list(trajs.t), list(trajs.x), built, None if trajs.u is None else list(trajs.u), **kwargs)
+            ident = identify(list(trajs.t), list(trajs.x), built, None if trajs.u is None else list(trajs.u), **kwargs,
+                             progress=lambda line: print(f"[phs_torch] {line}", flush=True))
         except (TypeError, ValueError) as err:  # identify() checks its options before any work
             if isinstance(err, ConfigError) or not any(name in str(err) for name in kwargs):
                 raise

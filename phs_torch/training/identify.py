@@ -62,7 +62,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
              learn_basis_variance: bool = False, noise_scale: Literal["fixed", "learned"] = "fixed",
              hamiltonian_kernel: RadialKind = "se", dx: Any = None, dx_var: Any = None,
              hamiltonian_mean: Any = None, model: Literal["exact", "variational"] = "exact", num_inducing: int = 256,
-             window: int = 256, band: int | None = None) -> Identification:
+             window: int = 256, band: int | None = None, progress: Callable[[str], None] | None = None) -> Identification:
     """Identify H and the learnable entries of ``structure`` from trajectories (see the module doc).
 
     Args:
@@ -116,8 +116,18 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         basis_variance: the prior variance of the basis weights (standardised units; default 1e4, the
             vague limit): their value, or the start of the learned ones with ``learn_basis_variance``
             (one per degree, by the marginal likelihood).
+        progress: called with one line after each stage (derivatives, pre-fit, coarse fit, final fit), saying
+            what was done and its seconds (a command's progress lines); None: silent.
     """
     began = time.perf_counter()
+    stage = [began]
+
+    def done(line: str) -> None:
+        if progress is not None:
+            now = time.perf_counter()
+            progress(f"{line} ({now - stage[0]:.1f} s)")
+            stage[0] = now
+
     coarse_points = check_int(coarse_points, "coarse_points", minimum=10)
     if time_kernel not in TIME_KERNELS:
         raise ValueError(f"`time_kernel` must be 'matern52', 'matern72' or 'se'; got {time_kernel!r}")
@@ -154,9 +164,11 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
                                                     window=window if variational else None, band=band)
         problem = standardised_problem(estimate, joint, U, structure, noise)
         info["t_derivatives"] = time.perf_counter() - began
+        done(f"derivatives and their error model: {time_kernel} time-GP on {problem.num_points} points")
         prefit = start_entries(problem, structure, degree=degree, warn_rel_std=warn_rel_std, start=start)
         messages = list(prefit.warnings)
         prefit_values = entry_values(structure)
+        done(f"start of the learnable entries: {'polynomial-H pre-fit' if start == 'prefit' else 'as given'}")
         X = problem.X
         prior = None
         if basis_degree is not None:
@@ -165,6 +177,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         state, jacobian, evaluations = coarse_fit(problem, structure, prefit.jacobian, coarse_points=coarse_points,
                                                   max_iter=max_iter, tolerance=tolerance, prior=prior, iterate=iterate,
                                                   **options)
+        done(f"coarse fit on {min(coarse_points, problem.num_points)} points: {evaluations} evaluations")
         if variational:
             fitted, banded = variational_recipe_model(problem, structure, jacobian, state, num_inducing=num_inducing,
                                                       hamiltonian_kernel=hamiltonian_kernel,
@@ -184,6 +197,8 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             del fitted.basis_prior  # the fitted variances live on in the weights' posterior covariance
             info["basis_variances"] = prior.variances().detach().tolist()
         info.update(evaluations=evaluations + fit.evaluations, loss=fit.loss, t_prefit=prefit.seconds)
+        done(f"{'collapsed-bound' if variational else 'marginal-likelihood'} fit on all {problem.num_points} points: "
+             f"{fit.evaluations} evaluations, loss {fit.loss:.6g}")
         messages += entry_disagreements(structure, prefit_values, disagreement)  # (fit_exact warned about bounds)
     messages = [str(w.message) for w in caught] + messages
     for message in dict.fromkeys(messages):
