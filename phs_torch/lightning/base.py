@@ -63,13 +63,13 @@ class PHSLightningModule(pl.LightningModule):
         super().__init__()
         self.structure_spec = validate_structure_spec(structure)
         build_structure(self.structure_spec)  # fail fast: every field is checked here
+        # the training inputs' per-channel range ``{"low": (m,), "high": (m,)}`` in the model's units, kept in the
+        # checkpoint so that a command driving the model can say when an input leaves it (None: no input)
+        self.input_range: dict[str, list[float]] | None = None
         self.model: nn.Module | None = None
         self._pending_initial_fit: PHSData | None = None  # see setup / on_fit_start
         self._recipe_state: dict[str, Any] | None = None  # the one recipe's problem, pre-fit Jacobian and values
         self.fit_warnings: list[str] = []
-        # the training inputs' per-channel range ``{"low": (m,), "high": (m,)}`` in the model's units, kept in the
-        # checkpoint so that a command driving the model can say when an input leaves it (None: no input)
-        self.input_range: dict[str, list[float]] | None = None
 
     # ------------------------------------------------------------------ subclass API
     def build_model(self, data: PHSData) -> nn.Module:
@@ -199,8 +199,8 @@ class PHSLightningModule(pl.LightningModule):
         if payload.get("format") != CHECKPOINT_FORMAT:
             raise ConfigError(f"ckpt_path: unsupported {CHECKPOINT_KEY} checkpoint format {payload.get('format')!r} "
                               f"(this version reads format {CHECKPOINT_FORMAT})")
-        self._pending_initial_fit = None  # the checkpoint's state replaces any initial fit
         self.input_range = payload.get("input_range")
+        self._pending_initial_fit = None  # the checkpoint's state replaces any initial fit
         self.restore_model(payload)
 
     # ------------------------------------------------------------------ shared prediction interface
