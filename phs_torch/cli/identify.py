@@ -250,4 +250,4 @@ def rollout_identification(path: str | Path, x0: Any, t: Any, u: Any, *, num_sam
                           "use --num_samples 0") from None
     p = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=samples.dtype, device=samples.device)
     lower, upper = quantiles(samples, p, dim=1)
-    return Integrated(t, mean, samples.mean(1), lower, upper, samples)
+    return Integrated(t, mean, samples.mean(1), lower, upper, samples, "H samples")

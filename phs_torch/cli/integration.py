@@ -38,7 +38,8 @@ from ..structure import build_structure
 from ..systems import MEASURED, KnownCase, get_case
 from .outputs import write_atomically
 
-__all__ = ["CheckpointInfo", "INPUT_RANGE_FACTOR", "Integrated", "check_input_range", "check_output_paths", "check_posterior", "inspect_checkpoint",
+__all__ = ["CheckpointInfo", "INPUT_RANGE_FACTOR", "Integrated", "check_input_range", "check_output_paths", "check_posterior",
+           "describe_equation_error", "equation_error_draws", "inspect_checkpoint",
            "integrate", "sample_options", "true_trajectory", "write_outputs"]
 
 
@@ -126,7 +127,7 @@ INPUT_RANGE_FACTOR = 2.0
 
 
 def check_input_range(info: CheckpointInfo, u: Tensor, what: str, factor: float = INPUT_RANGE_FACTOR) -> str | None:
-    """Warn when the input ``u (T, m)`` (or ``(m,)``, in the data's units) leaves the training inputs' range by
+    r"""Warn when the input ``u (T, m)`` (or ``(m,)``, in the data's units) leaves the training inputs' range by
     more than ``factor``: per channel c, with the range's centre :math:`\bar u_c` and half-width :math:`w_c`,
     :math:`\max_t |u_c(t) - \bar u_c| > factor \cdot w_c` (the ratio is the same in the data's and the model's
     units, which differ by an affine map per channel). There the model's response is the GP prior's
@@ -184,7 +185,8 @@ def check_output_paths(out: str, png: str | None) -> tuple[Path, Path]:
 @dataclass
 class Integrated:
     """Rolled-out trajectories in the library's layout: ``mean``, ``sample_mean``, ``lower``, ``upper``
-    ``(T, [B,] n)`` and ``samples (T, S, [B,] n)`` on ``t (T,)``."""
+    ``(T, [B,] n)`` and ``samples (T, S, [B,] n)`` on ``t (T,)``; ``band`` says what the samples carry: the
+    posterior's H samples, and the model's process noise when it has one."""
 
     t: Tensor
     mean: Tensor
@@ -192,6 +194,7 @@ class Integrated:
     lower: Tensor
     upper: Tensor
     samples: Tensor
+    band: str = "none (no samples)"  # what the sampled trajectories carry (:func:`integrate`)
 
 
 def integrate(
@@ -206,10 +209,16 @@ def integrate(
     sample_options: dict[str, Any],
     solver: dict[str, Any],
     progress: bool = True,
+    process_noise: bool = True,
 ) -> Integrated:
     """The posterior-mean trajectory (equal to ``module.rollout(x0, t, u, **solver)``) and, with
     ``num_samples`` > 0, the central ``level`` band of the sampled trajectories; all in the model's units
-    (:meth:`CheckpointInfo.data_states` converts them; the affine per-state map keeps the band's quantiles)."""
+    (:meth:`CheckpointInfo.data_states` converts them; the affine per-state map keeps the band's quantiles).
+
+    A model with a learned equation error (``model.regression_noise``, the process noise of the collapsed bound)
+    draws it with every H sample when ``process_noise`` (:func:`equation_error_draws`, the forcing of
+    :func:`~phs_torch.bands.sample_rollout`): what the model misses per step is then in the band as well as its
+    uncertainty about H (docs/silverbox.md)."""
     model = module.model
     if model is None:
         raise ConfigError("ckpt_path: the checkpoint holds no trained model")
@@ -238,10 +247,15 @@ def integrate(
     signal = as_input_signal(u, model.structure.m)
     if progress and signal is None:  # the bar reads the time from the input signal: none here
         print(f"[phs_torch] integrating {num_samples} sampled systems over t = {t0:g}..{t1:g} ...", flush=True)
+    noise = getattr(module, "regression_noise", None)
+    forcing, band = None, "H samples" + ("" if noise is None else " (process noise off)")
+    if noise is not None and process_noise:
+        forcing = equation_error_draws(module, t.shape[0], num_samples, seed).to(ref)
+        band = f"H samples + process noise ({describe_equation_error(noise)})"
     bar = TimeBar(t0, t1, f"{num_samples} samples", enabled=progress and signal is not None)
     try:
         bands = sample_rollout(paths, x0, t, None if signal is None else bar.signal(signal), levels=(level,), energy=None,
-                               **solver)
+                               process_noise=forcing, **solver)
     finally:
         bar.close()
     lower, upper = bands.band(level)
@@ -250,7 +264,29 @@ def integrate(
         warn_extrapolated_band(model, samples, t)
     if x0.dim() == 1:  # one initial state: drop the B axis
         samples, sample_mean, lower, upper = samples[:, :, 0], sample_mean[:, 0], lower[:, 0], upper[:, 0]
-    return Integrated(t, mean, sample_mean, lower, upper, samples)
+    return Integrated(t, mean, sample_mean, lower, upper, samples, band)
+
+
+def equation_error_draws(module: PHSLightningModule, steps: int, num_samples: int, seed: int) -> Tensor:
+    r"""``(steps, S, n)`` draws of the module's learned equation error (:meth:`phs_torch.noise.RegressionNoise.sample`,
+    one per output sample, seeded by ``seed + 1``), the process noise of :func:`~phs_torch.bands.sample_rollout`. For
+    second-order data (the module's units) the position rows are zero: :math:`\dot q = q'` holds exactly, so only
+    the acceleration rows' equation error drives the system. The draws are per output step, as the equation error
+    was learned per training sample: outputs on the training data's sampling step keep its correlation."""
+    forcing = module.regression_noise.sample(steps, num_samples, torch.Generator().manual_seed(seed + 1))
+    units = getattr(module, "units", None)
+    if units is not None:
+        forcing[..., : SecondOrderUnits.from_dict(units).k] = 0.0
+    return forcing
+
+
+def describe_equation_error(noise: Any) -> str:
+    """``"the learned equation error, AR(2) on state 2"``-like words for a :class:`~phs_torch.noise.RegressionNoise`."""
+    rows = [i + 1 for i, learned in enumerate(noise.learned) if learned]
+    text = f"the learned equation error of state(s) {rows}"
+    if noise.ar_rows:
+        text += f", AR({noise.ar_order}) on state(s) {[i + 1 for i in noise.ar_rows]}"
+    return text
 
 
 def true_trajectory(info: CheckpointInfo, x0: Tensor, t: Tensor, u: InputSignal) -> Tensor | None:
@@ -280,6 +316,8 @@ def write_outputs(
     write_atomically(out, lambda tmp: np.savez(tmp, **{k: np.asarray(v) for k, v in arrays.items()}))
     shapes = ", ".join(f"{k} {tuple(np.shape(arrays[k]))}" for k in ("t", "mean", "samples"))
     print(f"[phs_torch] {what} written to {out}: {shapes}", flush=True)
+    if int(np.asarray(arrays.get("num_samples", 0))) > 0 and "band" in arrays:
+        print(f"[phs_torch] band: {arrays['band']}", flush=True)
     flagged = str(arrays.get("input_warning", ""))
     if flagged:  # (warned when it was found; said again here, where the user reads the result)
         print(f"[phs_torch] warning: {flagged}", flush=True)

@@ -23,6 +23,9 @@ SHARED_OPTIONS: list[tuple[str, Any, Any, str]] = [
      "(exact models only; wider bands); auto: laplace for a model of the one recipe (an identification file, or a "
      "checkpoint of model.recipe: robust) with a constant structure (as sample_identified), none otherwise"),
     ("num_features", int | None, None, "random Fourier features per sample, even (default: phs_torch.sampling's, 2048)"),
+    ("process_noise", bool, True,
+     "with samples, draw the model's learned equation error (process noise) with each H sample, when it has one "
+     "(a checkpoint with model.regression_noise); false: the band of the H samples alone"),
     ("method", str, "dopri5", "torchdiffeq ODE solver, e.g. dopri5, dopri8, rk4, euler"),
     ("rtol", float | None, None,
      "relative tolerance of the adaptive solver, > 0 (default: 1e-7 for the mean model, 1e-6 for the samples)"),

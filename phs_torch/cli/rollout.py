@@ -13,6 +13,8 @@ The ``.npz`` holds
 * ``lower``, ``upper`` ``(T, n)``: the pointwise ``(1 - level) / 2`` and ``(1 + level) / 2``
   quantiles over the sampled trajectories (equal to ``mean`` when ``num_samples`` is 0);
 * ``samples`` ``(T, S, n)``: the sampled trajectories (S = ``num_samples``; ``(T, 0, n)`` for 0);
+* ``band``: what the samples carry: ``H samples``, or ``H samples + process noise (...)`` for a model with a
+  learned equation error (``model.regression_noise``; ``--process_noise false`` leaves it out), also printed;
 * ``x0``, ``level``, ``num_samples``;
 * ``input_warning``: empty, or the warning given when ``--u`` leaves the training inputs' range
   (:func:`~phs_torch.cli.integration.check_input_range`).
@@ -94,6 +96,7 @@ def rollout_checkpoint(
     atol: float | None = None,
     device: str = "cpu",
     progress: bool = False,
+    process_noise: bool = True,
 ) -> RolloutResult:
     """Roll out a trained checkpoint from ``x0``; the arrays of the module docstring (plus, for the
     plot, ``truth (T, [B,] n)`` when the checkpoint's data came from a known system)."""
@@ -111,7 +114,7 @@ def rollout_checkpoint(
         result = integrate(module, info.model_states(checked["x0"]), info.model_time(t), model_u,
                            num_samples=num_samples, seed=seed, level=level,
                            sample_options=sample_options(structure_posterior, num_features),
-                           solver=checked["solver"], progress=progress)
+                           solver=checked["solver"], progress=progress, process_noise=process_noise)
     truth = true_trajectory(info, checked["x0"], t, u_t)
     arrays: RolloutResult = {
         "t": t.numpy(),
@@ -123,6 +126,7 @@ def rollout_checkpoint(
         "x0": checked["x0"].numpy(),
         "level": np.asarray(level),
         "num_samples": np.asarray(num_samples),
+        "band": np.asarray(result.band),
         "input_warning": np.asarray(checked["input_warning"] or ""),
     }
     if truth is not None:

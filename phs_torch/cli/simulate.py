@@ -19,6 +19,8 @@ its last value. The output ``.npz`` holds
   :func:`phs_torch.bands.sample_rollout` hold them; ``(T, 0, n)`` for 0 samples);
 * ``x0 (n,)``, ``level``, ``num_samples``, ``interpolation``, and ``truth (T, n)`` when the
   checkpoint's data were simulated from a known system;
+* ``band``: what the samples carry (H samples, and the learned equation error as process noise when the model has
+  one and ``--process_noise`` is on, the default), also printed;
 * ``input_warning``: empty, or the warning given when the input leaves the training inputs' range by more than
   :data:`~phs_torch.cli.integration.INPUT_RANGE_FACTOR` (:func:`~phs_torch.cli.integration.check_input_range`):
   there the response is the prior's extrapolation.
@@ -128,6 +130,7 @@ def simulate_checkpoint(
     atol: float | None = None,
     device: str = "cpu",
     progress: bool = False,
+    process_noise: bool = True,
 ) -> dict[str, np.ndarray]:
     """The response of a checkpoint to the recorded input of ``input``: the arrays of the module docstring."""
     check_sampling(num_samples, level, num_features, structure_posterior)
@@ -163,7 +166,8 @@ def simulate_checkpoint(
         module = load_phs_checkpoint(ckpt_path, map_location=dev)
         result = integrate(module, info.model_states(start), info.model_time(t), None if model_u is None else model_u.to(dev),
                            num_samples=num_samples, seed=seed, level=level,
-                           sample_options=sample_options(structure_posterior, num_features), solver=solver, progress=progress)
+                           sample_options=sample_options(structure_posterior, num_features), solver=solver, progress=progress,
+                           process_noise=process_noise)
     out = {
         "t": arrays["t"],
         "mean": info.data_states(result.mean).cpu().numpy(),
@@ -173,6 +177,7 @@ def simulate_checkpoint(
         "x0": start.numpy(),
         "level": np.asarray(level),
         "num_samples": np.asarray(num_samples),
+        "band": np.asarray(result.band),
         "interpolation": np.asarray(u.interpolation if u is not None else "none"),
         "input_warning": np.asarray(outside or ""),
     }
