@@ -187,6 +187,11 @@ def plot_calibration(
     return fig
 
 
+#: a band narrower than this fraction of its axis' span is drawn as two edge lines (an area that thin hides
+#: under the mean's line)
+THIN_BAND = 0.01
+
+
 def rollout_figure(
     result: Mapping[str, np.ndarray],
     max_lines: int = 20,
@@ -195,9 +200,13 @@ def rollout_figure(
     truth: Any = None,
     time_label: str = "t",
     title: str | None = None,
+    measured: tuple[Any, Any] | None = None,
 ) -> "Figure":
     """One axis per state component over time: the posterior-mean model, the band and up to
-    ``max_lines`` sampled trajectories, and the truth where it is known.
+    ``max_lines`` sampled trajectories, the truth where it is known and a measured trajectory when given.
+
+    A band narrower than :data:`THIN_BAND` of an axis' span (hidden under the mean's line) is drawn as its two
+    edges, thin lines above the mean, and its legend entry gives its largest width.
 
     Args:
         result: the arrays of a rollout file: ``t (T,)``, ``mean``, ``lower``, ``upper`` ``(T, [B,] n)``,
@@ -206,6 +215,8 @@ def rollout_figure(
         truth: the true trajectory ``(T, [B,] n)`` on ``t``, drawn dashed (e.g. a known system's).
         time_label: the time axis label (e.g. ``"t [s]"``).
         title: the figure title (default: the initial state, ``rollout from x(0) = [...]``).
+        measured: ``(t (T',), x (T', c))``, a measured trajectory drawn as points on the first c state axes
+            (c <= n: e.g. the positions of second-order data), where it lies in the plotted time span.
     """
     plt = _pyplot()
     t, mean, lower, upper, samples = (np.asarray(result[k]) for k in ("t", "mean", "lower", "upper", "samples"))
@@ -220,15 +231,32 @@ def rollout_figure(
         raise ValueError(f"`labels` must name the {n} states; got {len(labels)}")
     if true is not None and true.shape != mean.shape:
         raise ValueError(f"`truth` must have shape {mean.shape} (T, n) like the rollout; got {true.shape}")
+    points = None
+    if measured is not None:
+        mt, mx = (np.asarray(v, dtype=np.float64) for v in measured)
+        mx = mx[:, None] if mx.ndim == 1 else mx
+        if mt.ndim != 1 or mx.ndim != 2 or mx.shape[0] != mt.shape[0] or not 1 <= mx.shape[1] <= n:
+            raise ValueError(f"`measured` must be (t (T',), x (T', c)) with 1 <= c <= n = {n}; got shapes {mt.shape}, {mx.shape}")
+        inside = (mt >= t[0]) & (mt <= t[-1])
+        points = (mt[inside], mx[inside])
     S = samples.shape[1]
     level = float(result["level"])
     fig, axes = plt.subplots(n, 1, figsize=(9, 2.2 * n + 0.6), sharex=True, squeeze=False)
     for j, ax in enumerate(axes[:, 0]):
         for s in range(min(S, max_lines)):
             ax.plot(t, samples[:, s, j], color="C0", lw=0.4, alpha=0.35)
-        if S:
-            ax.fill_between(t, lower[:, j], upper[:, j], color="C0", alpha=0.25, lw=0, label=f"{100 * level:g} % band ({S} samples)")
+        if points is not None and j < points[1].shape[1]:
+            ax.plot(points[0], points[1][:, j], ".", color="k", ms=2.5, label="measured")
+        band = f"{100 * level:g} % band ({S} samples)"
+        width = float(np.max(upper[:, j] - lower[:, j])) if S else 0.0
+        span = float(np.ptp(np.concatenate([mean[:, j], upper[:, j], lower[:, j]])))
+        thin = S > 0 and width < THIN_BAND * max(span, float(np.abs(mean[:, j]).max()), np.finfo(float).tiny)
+        if S and not thin:
+            ax.fill_between(t, lower[:, j], upper[:, j], color="C0", alpha=0.25, lw=0, label=band)
         ax.plot(t, mean[:, j], color="C1", lw=1.3, label="posterior-mean model")
+        if thin:  # hidden under the mean's line as an area: its edges, drawn over it
+            ax.plot(t, lower[:, j], color="C0", lw=0.6, zorder=3, label=f"{band}, at most {width:.2g} wide")
+            ax.plot(t, upper[:, j], color="C0", lw=0.6, zorder=3)
         if true is not None:
             ax.plot(t, true[:, j], "k--", lw=1.0, label="true system")
         ax.set_ylabel(labels[j])
@@ -241,7 +269,7 @@ def rollout_figure(
 
 
 def plot_rollout(result: Mapping[str, np.ndarray], path: str | Path, max_lines: int = 20, **kwargs: Any) -> Path:
-    """Write :func:`rollout_figure` (``kwargs``: its ``labels``, ``truth``, ``time_label``, ``title``)
+    """Write :func:`rollout_figure` (``kwargs``: its ``labels``, ``truth``, ``time_label``, ``title``, ``measured``)
     as a PNG to ``path`` (folders are created); returns the path."""
     fig = rollout_figure(result, max_lines, **kwargs)
     path = Path(path)

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from phs_torch.dynamics import time_grid
-from phs_torch.lightning import load_phs_checkpoint
+from phs_torch.lightning import PHSDataModule, load_phs_checkpoint
 from phs_torch.systems import magnet_oscillator
 from cli_helpers import CONFIG, QUIET, fitted_run, magnet_file, main, run_checkpoint, run_cli, run_folder  # noqa: F401
 
@@ -106,6 +106,25 @@ def test_known_system_metrics_for_simulated_data_and_when_asked(tmp_path, magnet
     out = np.load(tmp_path / "k.npz")
     t = time_grid(2.0, 0.01)
     np.testing.assert_array_equal(out["truth"], magnet_oscillator().simulate(torch.tensor([-3.0, 0.0]), t).numpy())
+
+
+def test_the_next_command_after_fit_draws_a_band_over_the_training_data(fitted_run, magnet_file, monkeypatch, capsys):
+    """The "next:" line ``fit`` prints is a command that runs as printed (here on a 2 s horizon) and gives a band of
+    posterior samples with the training data drawn over it."""
+    import shlex
+
+    from phs_torch.cli.fit import NEXT_SAMPLES, next_command
+
+    monkeypatch.chdir(fitted_run)
+    ckpt = run_checkpoint(fitted_run)
+    data = PHSDataModule(path=str(magnet_file))
+    command = shlex.split(next_command(str(ckpt), data))
+    assert command[:2] == ["phs-torch", "rollout"] and "--num_samples" in command and "--overlay" in command
+    run_cli([*command[1:], "--t_end", "2", "--out", "next.npz", "--progress", "false"])
+    out = np.load(fitted_run / "next.npz")
+    assert out["samples"].shape == (201, NEXT_SAMPLES, 2) and (out["upper"] - out["lower"])[1:].min() > 0
+    np.testing.assert_allclose(out["x0"], np.load(magnet_file)["x"][0].round(3))
+    assert (fitted_run / "next.png").stat().st_size > 1000 and "band: H samples" in capsys.readouterr().out
 
 
 def test_predict_writes_its_predictions(fitted_run, magnet_file, monkeypatch, capsys):

@@ -160,6 +160,10 @@ CASES = [
      "PHS_TORCH_NUM_THREADS: must be a positive int"),
     ("rollout ckpt unknown hparam", [*ROLL, "--ckpt_path", "{extra_hparam}", "--x0", "[-3, 0]"],
      "extra_hparam.ckpt is damaged: its hyperparameter(s) ['max_iters'] are not arguments of ExactPHSLightningModule"),
+    ("rollout overlay missing", [*ROLL, "--x0", "[-3, 0]", "--overlay", "nothing.csv"],
+     "overlay: file not found: nothing.csv (a trajectory file with t, x, or 'training')"),
+    ("rollout overlay trajectory", [*ROLL, "--x0", "[-3, 0]", "--overlay", "training", "--overlay_trajectory", "3"],
+     "overlay_trajectory: "),
     # simulate
     ("simulate input missing", [*SIM, "--input", "nothing.npz"], "input: file not found: nothing.npz"),
     ("simulate input not npz", [*SIM, "--input", "{in_text}"], "not an .npz archive"),

@@ -51,3 +51,35 @@ def test_known_system_labels_units_and_several_initial_states():
         rollout_figure(_result(), labels=["q"])
     with pytest.raises(ValueError, match="`truth` must have shape"):
         rollout_figure(_result(), truth=np.zeros((5, 2)))
+
+
+def test_a_band_narrower_than_the_line_is_drawn_as_its_edges():
+    """A band far thinner than the axis (width 1e-6 of a span of 2) would hide under the mean's line as an area: its
+    two edges are drawn over the mean instead, the legend giving its width; a wide band stays an area."""
+    result = _result()
+    result["lower"], result["upper"] = result["mean"] - 5e-7, result["mean"] + 5e-7
+    fig = rollout_figure(result)
+    for j, ax in enumerate(fig.axes):
+        assert not ax.collections  # no filled area
+        edges = [line for line in ax.get_lines() if line.get_zorder() == 3]
+        assert len(edges) == 2
+        np.testing.assert_array_equal(edges[0].get_ydata(), result["lower"][:, j])
+        np.testing.assert_array_equal(edges[1].get_ydata(), result["upper"][:, j])
+    assert "90 % band (3 samples), at most 1e-06 wide" in [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    wide = rollout_figure(_result())
+    assert all(len(ax.collections) == 1 for ax in wide.axes)
+    assert not any(line.get_zorder() == 3 for ax in wide.axes for line in ax.get_lines())
+
+
+def test_a_measured_trajectory_is_drawn_as_points_on_its_axes():
+    result = _result()
+    t = np.linspace(-1.0, 3.0, 41)  # beyond the plotted 0..2 on both sides: only the points inside are drawn
+    positions = np.sin(t)[:, None] + 0.01
+    fig = rollout_figure(result, measured=(t, positions))
+    inside = (t >= 0) & (t <= 2)
+    (points,) = [line for line in fig.axes[0].get_lines() if line.get_label() == "measured"]
+    np.testing.assert_array_equal(points.get_xdata(), t[inside])
+    np.testing.assert_array_equal(points.get_ydata(), positions[inside, 0])
+    assert not [line for line in fig.axes[1].get_lines() if line.get_label() == "measured"]  # a position-only trajectory
+    with pytest.raises(ValueError, match=r"`measured` must be \(t \(T',\), x \(T', c\)\) with 1 <= c <= n = 2"):
+        rollout_figure(result, measured=(t, np.zeros((41, 3))))

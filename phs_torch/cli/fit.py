@@ -45,7 +45,7 @@ from ..lightning import (
 )
 from ..settings import NUM_THREADS_ENV, apply_thread_policy
 
-__all__ = ["PHSCLI", "RUN_DIR_ENV", "TRAINER_DEFAULTS", "default_run_name"]
+__all__ = ["PHSCLI", "RUN_DIR_ENV", "TRAINER_DEFAULTS", "default_run_name", "next_command"]
 
 #: set by rank 0 for the processes a DDP launcher starts, so that they use the same run folder
 RUN_DIR_ENV = "PHS_TORCH_RUN_DIR"
@@ -239,11 +239,10 @@ class PHSCLI(LightningCLI):
         if path:
             lines.append(f"[phs_torch] checkpoint: {path}")
             if self.datamodule.hparams.order == 2:  # a driven measured system: replay a recorded input
-                lines.append(f"[phs_torch] next: phs-torch simulate --ckpt_path {path} --input IN.npz --out OUT.npz "
+                lines.append(f"[phs_torch] next: {next_command(path, self.datamodule)} "
                              "(IN.npz: t (T,), u (T, m); the output's state is (q, q') in the data's units)")
             else:
-                x0 = [round(float(v), 3) for v in self.datamodule.trajectories.x[0][0]]
-                lines.append(f'[phs_torch] next: phs-torch rollout --ckpt_path {path} --x0 "{x0}" --t_end 20')
+                lines.append(f"[phs_torch] next: {next_command(path, self.datamodule)}")
         print("\n".join(lines), flush=True)
 
     def after_predict(self) -> None:
@@ -256,6 +255,24 @@ class PHSCLI(LightningCLI):
             print(f"[phs_torch] metrics written to {_shown(self.run_dir or self.trainer.log_dir)}/metrics.csv", flush=True)
 
     after_test = after_validate
+
+
+#: the samples of the band the "next:" command draws
+NEXT_SAMPLES = 32
+
+
+def next_command(checkpoint: str, datamodule: Any) -> str:
+    """The command ``fit`` suggests after a fit: a rollout of the checkpoint from the first training state with a
+    band of :data:`NEXT_SAMPLES` posterior samples and the training data drawn over it (second-order data: a
+    simulation of a recorded input, ``IN.npz``, with the band)."""
+    if datamodule.hparams.order == 2:  # a driven measured system: replay a recorded input
+        return (f"phs-torch simulate --ckpt_path {checkpoint} --input IN.npz --num_samples {NEXT_SAMPLES} "
+                "--out OUT.npz")
+    x0 = [round(float(v), 3) for v in datamodule.trajectories.x[0][0]]
+    t0 = float(datamodule.trajectories.t[0][0])
+    start = "" if t0 == 0 else f" --t_start {t0:g}"
+    return (f'phs-torch rollout --ckpt_path {checkpoint} --x0 "{x0}"{start} --t_end {t0 + 20:g} --num_samples {NEXT_SAMPLES} '
+            "--overlay training")
 
 
 def _shown(path: Any) -> str:

@@ -47,7 +47,7 @@ from .integration import CheckpointInfo, Integrated, inspect_checkpoint
 from .outputs import claimed_outputs, write_atomically
 
 __all__ = ["IDENTIFY_OPTIONS", "identify_from_config", "inspect_identification", "inspect_model_file", "main",
-           "rollout_identification"]
+           "read_trajectories", "rollout_identification"]
 
 #: identify()'s keyword arguments a config may set (``options:``), with their defaults
 IDENTIFY_OPTIONS: dict[str, Any] = {
@@ -81,7 +81,9 @@ def build_parser() -> ArgumentParser:
     return parser
 
 
-def _trajectories(path: str | None, source: str | None, source_options: dict[str, Any]):
+def read_trajectories(path: str | None, source: str | None, source_options: dict[str, Any]) -> tuple[Any, str]:
+    """The :class:`~phs_torch.trajectories.TrajectorySet` of a trajectory file (``path``) or of a known or measured
+    data set (``source`` with ``source_options``), and its short name."""
     if path is not None:
         return trajectory_set(read_trajectory_file(path), str(path)), Path(path).name
     if source is None:
@@ -120,7 +122,7 @@ def identify_from_config(structure: dict[str, Any], data: dict[str, Any], option
 def _identify(structure: dict[str, Any], data: dict[str, Any], kwargs: dict[str, Any], out: Path,
               summary: Path) -> Identification:
     built = build_structure(structure)  # spec errors name their field
-    trajs, source = _trajectories(data.get("path"), data.get("source"), dict(data.get("source_options") or {}))
+    trajs, source = read_trajectories(data.get("path"), data.get("source"), dict(data.get("source_options") or {}))
     if trajs.n != built.n:
         hint = ("; positions without velocities (second-order data) go through phs-torch fit with data.order: 2"
                 if 2 * trajs.n == built.n else "")

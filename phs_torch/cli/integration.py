@@ -61,6 +61,7 @@ class CheckpointInfo:
     units: SecondOrderUnits | None = None
     identification: bool = False
     input_range: tuple[Tensor, Tensor] | None = None  # the training inputs' (low, high) per channel, model units
+    training_data: dict[str, Any] | None = None  # the datamodule's path, source, source_options (a checkpoint's)
 
     def labels(self) -> list[str]:
         """The states' axis labels: the known system's names and units, ``q1.., q1'..`` for second-order
@@ -118,8 +119,9 @@ def inspect_checkpoint(path: str) -> CheckpointInfo:
     if isinstance(recorded, dict) and structure.m:
         input_range = (torch.as_tensor(recorded["low"], dtype=torch.float64),
                        torch.as_tensor(recorded["high"], dtype=torch.float64))
+    training_data = {key: data.get(key) for key in ("path", "source", "source_options")} if data else None
     return CheckpointInfo(str(path), structure.n, structure.m, issubclass(cls, ExactPHSLightningModule), case, units,
-                          input_range=input_range)
+                          input_range=input_range, training_data=training_data)
 
 
 #: how far (in half-widths of the training inputs' range, from its centre) an input may reach before it is flagged
@@ -308,9 +310,11 @@ def write_outputs(
     truth: np.ndarray | None,
     what: str,
     title: str | None = None,
+    measured: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Path:
     """Write ``arrays`` to ``out`` (``.npz``) and, with ``plot``, the PNG of ``plotted`` (the arrays of
-    :func:`phs_torch.plotting.plot_rollout`: samples ``(T, S, [B,] n)``) with the truth when known, to
+    :func:`phs_torch.plotting.plot_rollout`: samples ``(T, S, [B,] n)``) with the truth when known (and the
+    ``measured`` trajectory ``(t, x)`` when given), to
     ``png``; print both paths. Returns ``out``. Each file is written under a temporary name and renamed into
     place (:func:`~phs_torch.cli.outputs.write_atomically`)."""
     write_atomically(out, lambda tmp: np.savez(tmp, **{k: np.asarray(v) for k, v in arrays.items()}))
@@ -330,7 +334,8 @@ def write_outputs(
             warnings.warn("matplotlib is not installed: no PNG written (pip install 'phs-torch[plot]')", stacklevel=2)
             return out
         written = write_atomically(png, lambda tmp: plot_rollout(plotted, tmp, labels=info.labels(), truth=truth,
-                                                                time_label=info.time_label(), title=title))
+                                                                time_label=info.time_label(), title=title,
+                                                                measured=measured))
         note = f" (with the true {info.case.name} system)" if truth is not None and info.case is not None else ""
         print(f"[phs_torch] plot written to {written}{note}", flush=True)
     return out

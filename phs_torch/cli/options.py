@@ -35,6 +35,10 @@ SHARED_OPTIONS: list[tuple[str, Any, Any, str]] = [
     ("out", str, None, "the output .npz file"),
     ("png", str | None, None, "the PNG (default: the output's name with .png)"),
     ("plot", bool, True, "write the PNG"),
+    ("overlay", str | None, None,
+     "a measured trajectory drawn over the plot: a trajectory file (t, x[, trajectory], .npz or .csv), or 'training' "
+     "(the checkpoint's training data)"),
+    ("overlay_trajectory", int, 0, "which trajectory of --overlay is drawn (0: the first)"),
     ("overwrite", bool, False, "replace the output files when they exist (default: refuse)"),
     ("progress", bool, True, "progress bars over simulated time"),
     ("num_threads", int | None, None, f"torch CPU threads (default: ${NUM_THREADS_ENV}, else 1 on machines with <= 2 cores)"),
@@ -72,7 +76,8 @@ def claimed(outputs: dict[str, Any]) -> Any:
 
 def parse_command(parser: ArgumentParser, argv: list[str] | None) -> tuple[dict[str, Any], dict[str, Any]]:
     """Parse ``argv``, apply the thread policy, and split the options into the command function's
-    keyword arguments and the outputs ``{out, png, plot, overwrite}`` (``out``/``png`` checked paths)."""
+    keyword arguments and the outputs ``{out, png, plot, overwrite, overlay, overlay_trajectory}`` (``out``/``png``
+    checked paths)."""
     options = parser.parse_args(argv).as_dict()
     options.pop("config", None)
     shared = take_shared(options)
@@ -81,5 +86,6 @@ def parse_command(parser: ArgumentParser, argv: list[str] | None) -> tuple[dict[
     except ValueError as err:
         raise ConfigError(str(err)) from None
     out, png = check_output_paths(shared.pop("out"), shared.pop("png"))
-    outputs = {"out": out, "png": png, "plot": shared.pop("plot"), "overwrite": shared.pop("overwrite")}
+    outputs = {"out": out, "png": png, "plot": shared.pop("plot"), "overwrite": shared.pop("overwrite"),
+               "overlay": shared.pop("overlay"), "overlay_trajectory": shared.pop("overlay_trajectory")}
     return {**options, **shared}, outputs

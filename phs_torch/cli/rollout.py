@@ -41,6 +41,7 @@ from .checks import check_device, check_grid, check_memory, check_sampling, chec
 from .identify import inspect_model_file, rollout_identification
 from .integration import check_input_range, check_posterior, integrate, sample_options, true_trajectory, write_outputs
 from .options import build_parser, claimed, parse_command
+from .overlay import read_overlay
 
 __all__ = ["main", "rollout_checkpoint"]
 
@@ -145,6 +146,10 @@ def main(argv: list[str] | None = None) -> Path:
     )
     options, outputs = parse_command(parser, argv)
     with claimed(outputs):
+        measured = None
+        if outputs["overlay"] is not None:  # checked before the work, also without a plot
+            measured = read_overlay(outputs["overlay"], outputs["overlay_trajectory"], inspect_model_file(options["ckpt_path"]))
         arrays = rollout_checkpoint(**options)
         return write_outputs(arrays, arrays, outputs["out"], outputs["png"], plot=outputs["plot"],
-                             info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="rollout")
+                             info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="rollout",
+                             measured=measured)

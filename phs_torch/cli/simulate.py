@@ -56,6 +56,7 @@ from .integration import (
     write_outputs,
 )
 from .options import build_parser, claimed, parse_command
+from .overlay import read_overlay
 
 __all__ = ["InputFile", "main", "read_input_file", "simulate_checkpoint"]
 
@@ -198,7 +199,11 @@ def main(argv: list[str] | None = None) -> Path:
     )
     options, outputs = parse_command(parser, argv)
     with claimed(outputs):
+        measured = None
+        if outputs["overlay"] is not None:  # checked before the work, also without a plot
+            measured = read_overlay(outputs["overlay"], outputs["overlay_trajectory"], inspect_model_file(options["ckpt_path"]))
         arrays = simulate_checkpoint(**options)
         return write_outputs(arrays, arrays, outputs["out"], outputs["png"], plot=outputs["plot"],
                              info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="simulation",
-                             title=f"response to {Path(options['input']).name} from x(0) = {arrays['x0'].tolist()}")
+                             title=f"response to {Path(options['input']).name} from x(0) = {arrays['x0'].tolist()}",
+                             measured=measured)
