@@ -91,14 +91,23 @@ def test_resume_continues_the_same_run_and_rollout(fitted_run, magnet_file, monk
 def test_known_system_metrics_for_simulated_data_and_when_asked(tmp_path, magnet_file, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     source = ["--data.source_options", "{num_points: 61, seed: 0}", "--model.init_args.max_iter", "30"]
-    run_cli(["fit", "--config", CONFIG, *source, *QUIET])
+    horizon = ["--known_system.t_end", "10"]  # (the case's 100 s: the same evaluation, 10x the solver's work)
+    run_cli(["fit", "--config", CONFIG, *source, *horizon, *QUIET])
     out = capsys.readouterr().out
     metrics = json.loads((run_folder(tmp_path, "magnet_exact") / "known_system_metrics.json").read_text())
     assert metrics["system"] == "magnet" and {"R_22", "h_rmse", "trajectory_mse"} <= set(metrics)
     assert f"learned R[2,2] = {metrics['R_22']:.4f}   (true 0.1)" in out
+    assert f"trajectory MSE    = {metrics['trajectory_mse']:.4f}   (x0 = [-3.0, 0.0], u = 0, 0..10 s)" in out
+    # the MSE is the rollout's against the true system over 0..10 s
+    module = load_phs_checkpoint(run_checkpoint(tmp_path, "magnet_exact"))
+    t10 = time_grid(10.0, 0.01)
+    x0 = torch.tensor([-3.0, 0.0], dtype=torch.float64)
+    with torch.no_grad():
+        mse = float((module.rollout(x0, t10) - magnet_oscillator().simulate(x0, t10)).pow(2).mean())
+    assert metrics["trajectory_mse"] == pytest.approx(mse, rel=1e-6)
     # a file with the magnet's data, evaluated against the magnet because the user says so
     run_cli(["fit", "--config", CONFIG, "--data.path", str(magnet_file), "--known_system.system", "magnet",
-             "--model.init_args.max_iter", "30", *QUIET])
+             "--model.init_args.max_iter", "30", *horizon, *QUIET])
     assert (run_folder(tmp_path) / "known_system_metrics.json").is_file()
     # the rollout of a checkpoint of simulated data draws (and saves) the true system
     ckpt = run_checkpoint(tmp_path, "magnet_exact")

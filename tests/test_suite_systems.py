@@ -35,17 +35,26 @@ STARTS = {
     "double_pendulum": {"b1": 1.0, "b2": 1.0},
     "lc_ladder": {"Rs": 1.0, "Rl": 1.0},
 }
-ALL_CASES = SUITE_CASES + HELDOUT_CASES
+#: the cases checked in the default run: a mechanical one with input (also the banded-noise tests'), a 3-state one
+#: without input and a held-out electrical ladder (n = 5); every case's clean training trajectories take seconds to
+#: tens of seconds to simulate, so the other cases run with ``pytest -m slow``
+DEFAULT_CASES = ("pendulum", "rigid_body", "lc_ladder")
+ALL_CASES = [name if name in DEFAULT_CASES else pytest.param(name, marks=pytest.mark.slow)
+             for name in SUITE_CASES + HELDOUT_CASES]
 
 
 @pytest.fixture(scope="module")
 def cases(suite_case):
-    """Every case (the suite and the held-out ones), with its clean training trajectories simulated once per
-    session (the slow part)."""
-    out = {name: suite_case(name) for name in ALL_CASES}
-    for case in out.values():
-        case.clean_training()
-    return out
+    """The cases by name (the suite and the held-out ones), each with its clean training trajectories simulated
+    once per session, when a test first asks for it (the slow part)."""
+
+    class Cases:
+        def __getitem__(self, name: str):
+            case = suite_case(name)
+            case.clean_training()
+            return case
+
+    return Cases()
 
 
 def _sample_states(case, count: int = 24) -> torch.Tensor:

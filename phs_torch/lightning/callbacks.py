@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import lightning.pytorch as pl
 import torch
 from lightning.pytorch.utilities import rank_zero_only
 
+from ..dynamics import time_grid
 from ..errors import ConfigError
 from ..systems import KnownCase, get_case
 from .base import PHSLightningModule
@@ -18,13 +20,14 @@ from .runs import run_directory
 __all__ = ["KnownSystemMetrics", "known_system_metrics"]
 
 
-def known_system_metrics(module: PHSLightningModule, case: KnownCase) -> dict[str, float]:
+def known_system_metrics(module: PHSLightningModule, case: KnownCase, t_end: float | None = None) -> dict[str, float]:
     """The case's evaluation of a trained module (see :mod:`phs_torch.systems.cases`):
 
     * ``R_ii`` learned diagonal of R (``R_ii_true`` the truth);
     * ``h_rmse``: RMSE of H on the evaluation points, true and learned both centred on their mean;
     * ``trajectory_mse``: MSE over all time steps and components of the posterior-mean rollout from
-      the case's ``x0`` with u = 0, against the true system.
+      the case's ``x0`` with u = 0, against the true system, over the case's test times (``0..t_end`` at the
+      case's step with ``t_end``).
     """
     system = case.system()
     model = module._eval_model()
@@ -40,7 +43,7 @@ def known_system_metrics(module: PHSLightningModule, case: KnownCase) -> dict[st
         H = module.predict_hamiltonian(X)
         H_true = system.hamiltonian(X.cpu()).to(ref)
         out["h_rmse"] = float(((H - H.mean()) - (H_true - H_true.mean())).pow(2).mean().sqrt())
-        t = case.test_times()
+        t = case.test_times() if t_end is None else time_grid(t_end, case.dt)
         x0 = torch.tensor(case.x0, dtype=torch.float64)
         x_true = system.simulate(x0, t)
         x_pred = module.rollout(x0.to(ref), t.to(ref)).cpu()
@@ -61,14 +64,18 @@ class KnownSystemMetrics(pl.Callback):
             ``"coupled_msd"``) evaluates against that system whatever the data (use it for a file that
             holds data of that system); ``"none"`` turns the evaluation off.
         path: where to write the JSON (default: the run's folder, the logger's ``log_dir``).
+        t_end: the trajectory MSE's horizon (default: the case's, e.g. 100 s for the magnet).
     """
 
-    def __init__(self, system: str = "auto", path: str | None = None) -> None:
+    def __init__(self, system: str = "auto", path: str | None = None, t_end: float | None = None) -> None:
         super().__init__()
         if system not in ("auto", "none"):
             get_case(system, "KnownSystemMetrics.system")  # a bad name fails at construction
         self.system = system
         self.path = path
+        if t_end is not None and not (isinstance(t_end, (int, float)) and math.isfinite(t_end) and t_end > 0):
+            raise ConfigError(f"KnownSystemMetrics.t_end: must be a positive number of seconds or null; got {t_end!r}")
+        self.t_end = t_end
         self.case: KnownCase | None = None
         self.metrics: dict[str, float] = {}
         self.skipped: str | None = None
@@ -109,7 +116,7 @@ class KnownSystemMetrics(pl.Callback):
                 print(self.skipped, flush=True)
             return
         start = time.perf_counter()
-        metrics = known_system_metrics(pl_module, self.case)
+        metrics = known_system_metrics(pl_module, self.case, self.t_end)
         metrics["fit_seconds"] = self._train_seconds
         metrics["evaluation_seconds"] = time.perf_counter() - start
         dm = trainer.datamodule
@@ -126,7 +133,7 @@ class KnownSystemMetrics(pl.Callback):
                 lines.append(f"  learned R[{i + 1},{i + 1}] = {metrics[key]:.4f}   (true {metrics[f'{key}_true']:g})")
         lines.append(f"  H RMSE (centred)  = {metrics['h_rmse']:.4f}")
         x0 = list(case.x0)
-        lines.append(f"  trajectory MSE    = {metrics['trajectory_mse']:.4f}   (x0 = {x0}, u = 0, 0..{case.t_end:g} s)")
+        lines.append(f"  trajectory MSE    = {metrics['trajectory_mse']:.4f}   (x0 = {x0}, u = 0, 0..{self.t_end or case.t_end:g} s)")
         lines.append(f"  fit {metrics['fit_seconds']:.1f} s, evaluation {metrics['evaluation_seconds']:.1f} s")
         print("\n".join(lines), flush=True)
         for logger in trainer.loggers:
