@@ -121,3 +121,23 @@ def test_an_input_far_outside_the_training_inputs_is_flagged(fitted_run, magnet_
     with pytest.warns(UserWarning, match=r"u: input u1 reaches 5e\+06 in magnitude"):
         out = rollout_checkpoint(str(ckpt), [1.0, 0.0], t_end=0.2, dt=0.1, u=[5e6], method="rk4")
     assert "input u1" in str(out["input_warning"])
+
+
+def test_compose_writes_samples_time_first_as_rollout_and_simulate(tmp_path):
+    """One sample-array convention: ``compose``'s samples are ``(T, S, n)`` as ``rollout``'s, ``simulate``'s and
+    ``sample_rollout``'s, the band their quantiles over axis 1."""
+    import yaml
+
+    from phs_torch.cli.compose import main as compose
+
+    spec = {"parts": [{"name": "motor", "known": "phs_torch.systems.motor_load:motor", "ports": ["voltage", "shaft"]},
+                      {"name": "load", "known": "phs_torch.systems.motor_load:torsion_load", "ports": ["drive"]}],
+            "connections": [{"feedback": ["motor.shaft", "load.drive"]}],
+            "input": {"multisine": [{"amplitudes": [1.0], "frequencies": [2.0]}]},
+            "times": {"end": 0.5, "step": 0.1}, "x0": [0.0, 0.1, 0.0, 0.0], "num_samples": 3}
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(spec))
+    with np.load(compose(["--config", str(tmp_path / "c.yaml"), "--out", str(tmp_path / "o.npz")])) as out:
+        assert out["samples"].shape == (6, 3, 4) and out["mean"].shape == (6, 4)
+        np.testing.assert_array_equal(out["samples"][0], np.tile(spec["x0"], (3, 1)))
+        np.testing.assert_allclose(out["upper"], np.quantile(out["samples"], 0.975, axis=1, method="weibull"), rtol=0,
+                                   atol=1e-12)
