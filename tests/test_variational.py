@@ -276,6 +276,8 @@ def test_sample_paths_from_q_match_the_variational_posterior(small_data):
     torch.testing.assert_close(small.power_balance(xs), -torch.einsum("sbi,ij,sbj->sb", g, R, g), rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow  # a study (tens of seconds); the default run keeps the sparse model's recovery on the magnet and the
+# exact model's on these four states (test_model.py)
 def test_four_states_two_inputs_recover_the_damping():
     """n = 4, m = 2 (two coupled mass-spring-dampers, 4 x 101 points, std 0.05 noise): the sparse model
     (M = 96, collapsed warm start, then minibatch epochs) learns d = (0.1, 0.2) and predicts dx/dt.
