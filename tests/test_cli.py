@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from phs_torch.dynamics import time_grid
-from phs_torch.lightning import load_phs_checkpoint
+from phs_torch.lightning import PHSDataModule, load_phs_checkpoint
 from phs_torch.systems import magnet_oscillator
 from cli_helpers import CONFIG, QUIET, fitted_run, magnet_file, main, run_checkpoint, run_cli, run_folder  # noqa: F401
 
@@ -91,14 +91,23 @@ def test_resume_continues_the_same_run_and_rollout(fitted_run, magnet_file, monk
 def test_known_system_metrics_for_simulated_data_and_when_asked(tmp_path, magnet_file, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     source = ["--data.source_options", "{num_points: 61, seed: 0}", "--model.init_args.max_iter", "30"]
-    run_cli(["fit", "--config", CONFIG, *source, *QUIET])
+    horizon = ["--known_system.t_end", "10"]  # (the case's 100 s: the same evaluation, 10x the solver's work)
+    run_cli(["fit", "--config", CONFIG, *source, *horizon, *QUIET])
     out = capsys.readouterr().out
     metrics = json.loads((run_folder(tmp_path, "magnet_exact") / "known_system_metrics.json").read_text())
     assert metrics["system"] == "magnet" and {"R_22", "h_rmse", "trajectory_mse"} <= set(metrics)
     assert f"learned R[2,2] = {metrics['R_22']:.4f}   (true 0.1)" in out
+    assert f"trajectory MSE    = {metrics['trajectory_mse']:.4f}   (x0 = [-3.0, 0.0], u = 0, 0..10 s)" in out
+    # the MSE is the rollout's against the true system over 0..10 s
+    module = load_phs_checkpoint(run_checkpoint(tmp_path, "magnet_exact"))
+    t10 = time_grid(10.0, 0.01)
+    x0 = torch.tensor([-3.0, 0.0], dtype=torch.float64)
+    with torch.no_grad():
+        mse = float((module.rollout(x0, t10) - magnet_oscillator().simulate(x0, t10)).pow(2).mean())
+    assert metrics["trajectory_mse"] == pytest.approx(mse, rel=1e-6)
     # a file with the magnet's data, evaluated against the magnet because the user says so
     run_cli(["fit", "--config", CONFIG, "--data.path", str(magnet_file), "--known_system.system", "magnet",
-             "--model.init_args.max_iter", "30", *QUIET])
+             "--model.init_args.max_iter", "30", *horizon, *QUIET])
     assert (run_folder(tmp_path) / "known_system_metrics.json").is_file()
     # the rollout of a checkpoint of simulated data draws (and saves) the true system
     ckpt = run_checkpoint(tmp_path, "magnet_exact")
@@ -106,6 +115,25 @@ def test_known_system_metrics_for_simulated_data_and_when_asked(tmp_path, magnet
     out = np.load(tmp_path / "k.npz")
     t = time_grid(2.0, 0.01)
     np.testing.assert_array_equal(out["truth"], magnet_oscillator().simulate(torch.tensor([-3.0, 0.0]), t).numpy())
+
+
+def test_the_next_command_after_fit_draws_a_band_over_the_training_data(fitted_run, magnet_file, monkeypatch, capsys):
+    """The "next:" line ``fit`` prints is a command that runs as printed (here on a 2 s horizon) and gives a band of
+    posterior samples with the training data drawn over it."""
+    import shlex
+
+    from phs_torch.cli.fit import NEXT_SAMPLES, next_command
+
+    monkeypatch.chdir(fitted_run)
+    ckpt = run_checkpoint(fitted_run)
+    data = PHSDataModule(path=str(magnet_file))
+    command = shlex.split(next_command(str(ckpt), data))
+    assert command[:2] == ["phs-torch", "rollout"] and "--num_samples" in command and "--overlay" in command
+    run_cli([*command[1:], "--t_end", "2", "--out", "next.npz", "--progress", "false"])
+    out = np.load(fitted_run / "next.npz")
+    assert out["samples"].shape == (201, NEXT_SAMPLES, 2) and (out["upper"] - out["lower"])[1:].min() > 0
+    np.testing.assert_allclose(out["x0"], np.load(magnet_file)["x"][0].round(3))
+    assert (fitted_run / "next.png").stat().st_size > 1000 and "band: H samples" in capsys.readouterr().out
 
 
 def test_predict_writes_its_predictions(fitted_run, magnet_file, monkeypatch, capsys):

@@ -47,12 +47,12 @@ from .integration import CheckpointInfo, Integrated, inspect_checkpoint
 from .outputs import claimed_outputs, write_atomically
 
 __all__ = ["IDENTIFY_OPTIONS", "identify_from_config", "inspect_identification", "inspect_model_file", "main",
-           "rollout_identification"]
+           "read_trajectories", "rollout_identification"]
 
 #: identify()'s keyword arguments a config may set (``options:``), with their defaults
 IDENTIFY_OPTIONS: dict[str, Any] = {
     name: p.default for name, p in inspect.signature(identify).parameters.items()
-    if p.kind is inspect.Parameter.KEYWORD_ONLY and name not in ("dx", "dx_var")  # (those come with the data)
+    if p.kind is inspect.Parameter.KEYWORD_ONLY and name not in ("dx", "dx_var", "progress")  # (data; the command's)
 }
 
 
@@ -81,7 +81,9 @@ def build_parser() -> ArgumentParser:
     return parser
 
 
-def _trajectories(path: str | None, source: str | None, source_options: dict[str, Any]):
+def read_trajectories(path: str | None, source: str | None, source_options: dict[str, Any]) -> tuple[Any, str]:
+    """The :class:`~phs_torch.trajectories.TrajectorySet` of a trajectory file (``path``) or of a known or measured
+    data set (``source`` with ``source_options``), and its short name."""
     if path is not None:
         return trajectory_set(read_trajectory_file(path), str(path)), Path(path).name
     if source is None:
@@ -120,7 +122,7 @@ def identify_from_config(structure: dict[str, Any], data: dict[str, Any], option
 def _identify(structure: dict[str, Any], data: dict[str, Any], kwargs: dict[str, Any], out: Path,
               summary: Path) -> Identification:
     built = build_structure(structure)  # spec errors name their field
-    trajs, source = _trajectories(data.get("path"), data.get("source"), dict(data.get("source_options") or {}))
+    trajs, source = read_trajectories(data.get("path"), data.get("source"), dict(data.get("source_options") or {}))
     if trajs.n != built.n:
         hint = ("; positions without velocities (second-order data) go through phs-torch fit with data.order: 2"
                 if 2 * trajs.n == built.n else "")
@@ -143,7 +145,8 @@ def _identify(structure: dict[str, Any], data: dict[str, Any], kwargs: dict[str,
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # identify's warnings are kept in ident.warnings and printed below
         try:
-            ident = identify(list(trajs.t), list(trajs.x), built, None if trajs.u is None else list(trajs.u), **kwargs)
+            ident = identify(list(trajs.t), list(trajs.x), built, None if trajs.u is None else list(trajs.u), **kwargs,
+                             progress=lambda line: print(f"[phs_torch] {line}", flush=True))
         except (TypeError, ValueError) as err:  # identify() checks its options before any work
             if isinstance(err, ConfigError) or not any(name in str(err) for name in kwargs):
                 raise
@@ -201,7 +204,10 @@ def inspect_identification(path: str | Path, archive: dict[str, Any] | None = No
         candidate = get_case(source, "source (of the identification)")
         system = candidate.system()
         case = candidate if (system.n, system.structure.m) == (saved["n"], saved["m"]) else None
-    return CheckpointInfo(str(path), saved["n"], saved["m"], True, case, identification=True)
+    train_u = (archive.get("payload") or {}).get("train_u")  # in the data's units (the standardisation keeps u)
+    input_range = None if train_u is None or not saved["m"] else (train_u.amin(0).to(torch.float64),
+                                                                   train_u.amax(0).to(torch.float64))
+    return CheckpointInfo(str(path), saved["n"], saved["m"], True, case, identification=True, input_range=input_range)
 
 
 def inspect_model_file(path: str | Path) -> CheckpointInfo:
@@ -246,4 +252,4 @@ def rollout_identification(path: str | Path, x0: Any, t: Any, u: Any, *, num_sam
                           "use --num_samples 0") from None
     p = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=samples.dtype, device=samples.device)
     lower, upper = quantiles(samples, p, dim=1)
-    return Integrated(t, mean, samples.mean(1), lower, upper, samples)
+    return Integrated(t, mean, samples.mean(1), lower, upper, samples, "H samples")

@@ -28,6 +28,7 @@ from ..lightning import (
     ExactPHSLightningModule,
     PHSLightningModule,
     TimeBar,
+    check_hyperparameter_names,
     checkpoint_class,
     read_checkpoint,
 )
@@ -37,7 +38,8 @@ from ..structure import build_structure
 from ..systems import MEASURED, KnownCase, get_case
 from .outputs import write_atomically
 
-__all__ = ["CheckpointInfo", "Integrated", "check_output_paths", "check_posterior", "inspect_checkpoint",
+__all__ = ["CheckpointInfo", "INPUT_RANGE_FACTOR", "Integrated", "check_input_range", "check_output_paths", "check_posterior",
+           "describe_equation_error", "equation_error_draws", "inspect_checkpoint",
            "integrate", "sample_options", "true_trajectory", "write_outputs"]
 
 
@@ -47,7 +49,9 @@ class CheckpointInfo:
     its data were simulated from (None for a user's file) and, for a model trained in the standardised
     units of second-order data, those units (states, times and inputs are converted at the boundary:
     the user's x0, t, u and the outputs are in the data's units, state ``(q, q')``). ``identification``: the
-    file is an identification (``phs-torch identify``), whose model works in the data's units itself."""
+    file is an identification (``phs-torch identify``), whose model works in the data's units itself.
+    ``input_range``: the training inputs' lowest and highest value per channel ``(m,)`` in the model's units
+    (None when the file does not record them)."""
 
     path: str
     n: int
@@ -56,6 +60,8 @@ class CheckpointInfo:
     case: KnownCase | None
     units: SecondOrderUnits | None = None
     identification: bool = False
+    input_range: tuple[Tensor, Tensor] | None = None  # the training inputs' (low, high) per channel, model units
+    training_data: dict[str, Any] | None = None  # the datamodule's path, source, source_options (a checkpoint's)
 
     def labels(self) -> list[str]:
         """The states' axis labels: the known system's names and units, ``q1.., q1'..`` for second-order
@@ -96,6 +102,7 @@ def inspect_checkpoint(path: str) -> CheckpointInfo:
     """The :class:`CheckpointInfo` of the checkpoint at ``path`` (a CheckpointError if it is none)."""
     checkpoint = read_checkpoint(path)
     cls = checkpoint_class(checkpoint, path)
+    check_hyperparameter_names(checkpoint, cls, path)
     hparams = checkpoint.get("hyper_parameters") or {}
     if "structure" not in hparams:
         raise ConfigError(f"ckpt_path: {path} is damaged: its hyperparameters hold no structure spec")
@@ -105,9 +112,49 @@ def inspect_checkpoint(path: str) -> CheckpointInfo:
     if data.get("path") is None and data.get("source") is not None and data["source"] not in MEASURED:
         candidate = get_case(data["source"], "data.source (of the checkpoint)")
         case = candidate if candidate.system().structure.m == structure.m and candidate.system().n == structure.n else None
-    units = (checkpoint.get(CHECKPOINT_KEY) or {}).get("units")
-    units = None if units is None else SecondOrderUnits.from_dict(units)
-    return CheckpointInfo(str(path), structure.n, structure.m, issubclass(cls, ExactPHSLightningModule), case, units)
+    payload = checkpoint.get(CHECKPOINT_KEY) or {}
+    units = None if payload.get("units") is None else SecondOrderUnits.from_dict(payload["units"])
+    recorded = payload.get("input_range")
+    input_range = None
+    if isinstance(recorded, dict) and structure.m:
+        input_range = (torch.as_tensor(recorded["low"], dtype=torch.float64),
+                       torch.as_tensor(recorded["high"], dtype=torch.float64))
+    training_data = {key: data.get(key) for key in ("path", "source", "source_options")} if data else None
+    return CheckpointInfo(str(path), structure.n, structure.m, issubclass(cls, ExactPHSLightningModule), case, units,
+                          input_range=input_range, training_data=training_data)
+
+
+#: how far (in half-widths of the training inputs' range, from its centre) an input may reach before it is flagged
+INPUT_RANGE_FACTOR = 2.0
+
+
+def check_input_range(info: CheckpointInfo, u: Tensor, what: str, factor: float = INPUT_RANGE_FACTOR) -> str | None:
+    r"""Warn when the input ``u (T, m)`` (or ``(m,)``, in the data's units) leaves the training inputs' range by
+    more than ``factor``: per channel c, with the range's centre :math:`\bar u_c` and half-width :math:`w_c`,
+    :math:`\max_t |u_c(t) - \bar u_c| > factor \cdot w_c` (the ratio is the same in the data's and the model's
+    units, which differ by an affine map per channel). There the model's response is the GP prior's
+    extrapolation of H and of the input's effect. Returns the warning's text (None when inside or not known)."""
+    if info.input_range is None:
+        return None
+    low, high = info.input_range
+    values = info.model_inputs(u.reshape(-1, info.m).to(low))
+    centre, half = (low + high) / 2, (high - low) / 2
+    reach = (values - centre).abs().amax(0)  # (m,)
+    outside = reach > factor * half + 1e-12 * (1 + centre.abs())
+    if not bool(outside.any()):
+        return None
+    c = int(torch.nonzero(outside)[0])
+    ratio = float(reach[c] / half[c]) if float(half[c]) > 0 else float("inf")
+    data_low, data_high = low, high
+    if info.units is not None:  # back to the data's units: u = u_0 + sigma_u * u_model
+        scale, offset = (torch.as_tensor(v, dtype=low.dtype) for v in (info.units.input_scale, info.units.input_offset))
+        data_low, data_high = offset + scale * low, offset + scale * high
+    text = (f"{what}: input u{c + 1} reaches {float(u.reshape(-1, info.m)[:, c].abs().max()):.4g} in magnitude, "
+            f"{ratio:.3g} x the half-width of the training inputs' range [{float(data_low[c]):.4g}, "
+            f"{float(data_high[c]):.4g}] from its centre: there the response is the GP prior's extrapolation, not "
+            "learned from data")
+    warnings.warn(text, UserWarning, stacklevel=2)
+    return text
 
 
 def check_posterior(structure_posterior: str, info: CheckpointInfo) -> None:
@@ -140,7 +187,8 @@ def check_output_paths(out: str, png: str | None) -> tuple[Path, Path]:
 @dataclass
 class Integrated:
     """Rolled-out trajectories in the library's layout: ``mean``, ``sample_mean``, ``lower``, ``upper``
-    ``(T, [B,] n)`` and ``samples (T, S, [B,] n)`` on ``t (T,)``."""
+    ``(T, [B,] n)`` and ``samples (T, S, [B,] n)`` on ``t (T,)``; ``band`` says what the samples carry: the
+    posterior's H samples, and the model's process noise when it has one."""
 
     t: Tensor
     mean: Tensor
@@ -148,6 +196,7 @@ class Integrated:
     lower: Tensor
     upper: Tensor
     samples: Tensor
+    band: str = "none (no samples)"  # what the sampled trajectories carry (:func:`integrate`)
 
 
 def integrate(
@@ -162,10 +211,16 @@ def integrate(
     sample_options: dict[str, Any],
     solver: dict[str, Any],
     progress: bool = True,
+    process_noise: bool = True,
 ) -> Integrated:
     """The posterior-mean trajectory (equal to ``module.rollout(x0, t, u, **solver)``) and, with
     ``num_samples`` > 0, the central ``level`` band of the sampled trajectories; all in the model's units
-    (:meth:`CheckpointInfo.data_states` converts them; the affine per-state map keeps the band's quantiles)."""
+    (:meth:`CheckpointInfo.data_states` converts them; the affine per-state map keeps the band's quantiles).
+
+    A model with a learned equation error (``model.regression_noise``, the process noise of the collapsed bound)
+    draws it with every H sample when ``process_noise`` (:func:`equation_error_draws`, the forcing of
+    :func:`~phs_torch.bands.sample_rollout`): what the model misses per step is then in the band as well as its
+    uncertainty about H (docs/silverbox.md)."""
     model = module.model
     if model is None:
         raise ConfigError("ckpt_path: the checkpoint holds no trained model")
@@ -194,10 +249,15 @@ def integrate(
     signal = as_input_signal(u, model.structure.m)
     if progress and signal is None:  # the bar reads the time from the input signal: none here
         print(f"[phs_torch] integrating {num_samples} sampled systems over t = {t0:g}..{t1:g} ...", flush=True)
+    noise = getattr(module, "regression_noise", None)
+    forcing, band = None, "H samples" + ("" if noise is None else " (process noise off)")
+    if noise is not None and process_noise:
+        forcing = equation_error_draws(module, t.shape[0], num_samples, seed).to(ref)
+        band = f"H samples + process noise ({describe_equation_error(noise)})"
     bar = TimeBar(t0, t1, f"{num_samples} samples", enabled=progress and signal is not None)
     try:
         bands = sample_rollout(paths, x0, t, None if signal is None else bar.signal(signal), levels=(level,), energy=None,
-                               **solver)
+                               process_noise=forcing, **solver)
     finally:
         bar.close()
     lower, upper = bands.band(level)
@@ -206,7 +266,29 @@ def integrate(
         warn_extrapolated_band(model, samples, t)
     if x0.dim() == 1:  # one initial state: drop the B axis
         samples, sample_mean, lower, upper = samples[:, :, 0], sample_mean[:, 0], lower[:, 0], upper[:, 0]
-    return Integrated(t, mean, sample_mean, lower, upper, samples)
+    return Integrated(t, mean, sample_mean, lower, upper, samples, band)
+
+
+def equation_error_draws(module: PHSLightningModule, steps: int, num_samples: int, seed: int) -> Tensor:
+    r"""``(steps, S, n)`` draws of the module's learned equation error (:meth:`phs_torch.noise.RegressionNoise.sample`,
+    one per output sample, seeded by ``seed + 1``), the process noise of :func:`~phs_torch.bands.sample_rollout`. For
+    second-order data (the module's units) the position rows are zero: :math:`\dot q = q'` holds exactly, so only
+    the acceleration rows' equation error drives the system. The draws are per output step, as the equation error
+    was learned per training sample: outputs on the training data's sampling step keep its correlation."""
+    forcing = module.regression_noise.sample(steps, num_samples, torch.Generator().manual_seed(seed + 1))
+    units = getattr(module, "units", None)
+    if units is not None:
+        forcing[..., : SecondOrderUnits.from_dict(units).k] = 0.0
+    return forcing
+
+
+def describe_equation_error(noise: Any) -> str:
+    """``"the learned equation error, AR(2) on state 2"``-like words for a :class:`~phs_torch.noise.RegressionNoise`."""
+    rows = [i + 1 for i, learned in enumerate(noise.learned) if learned]
+    text = f"the learned equation error of state(s) {rows}"
+    if noise.ar_rows:
+        text += f", AR({noise.ar_order}) on state(s) {[i + 1 for i in noise.ar_rows]}"
+    return text
 
 
 def true_trajectory(info: CheckpointInfo, x0: Tensor, t: Tensor, u: InputSignal) -> Tensor | None:
@@ -228,14 +310,21 @@ def write_outputs(
     truth: np.ndarray | None,
     what: str,
     title: str | None = None,
+    measured: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> Path:
     """Write ``arrays`` to ``out`` (``.npz``) and, with ``plot``, the PNG of ``plotted`` (the arrays of
-    :func:`phs_torch.plotting.plot_rollout`: samples ``(T, S, [B,] n)``) with the truth when known, to
+    :func:`phs_torch.plotting.plot_rollout`: samples ``(T, S, [B,] n)``) with the truth when known (and the
+    ``measured`` trajectory ``(t, x)`` when given), to
     ``png``; print both paths. Returns ``out``. Each file is written under a temporary name and renamed into
     place (:func:`~phs_torch.cli.outputs.write_atomically`)."""
     write_atomically(out, lambda tmp: np.savez(tmp, **{k: np.asarray(v) for k, v in arrays.items()}))
     shapes = ", ".join(f"{k} {tuple(np.shape(arrays[k]))}" for k in ("t", "mean", "samples"))
     print(f"[phs_torch] {what} written to {out}: {shapes}", flush=True)
+    if int(np.asarray(arrays.get("num_samples", 0))) > 0 and "band" in arrays:
+        print(f"[phs_torch] band: {arrays['band']}", flush=True)
+    flagged = str(arrays.get("input_warning", ""))
+    if flagged:  # (warned when it was found; said again here, where the user reads the result)
+        print(f"[phs_torch] warning: {flagged}", flush=True)
     if plot:
         try:
             import matplotlib  # optional dependency (extra `plot`)
@@ -245,7 +334,8 @@ def write_outputs(
             warnings.warn("matplotlib is not installed: no PNG written (pip install 'phs-torch[plot]')", stacklevel=2)
             return out
         written = write_atomically(png, lambda tmp: plot_rollout(plotted, tmp, labels=info.labels(), truth=truth,
-                                                                time_label=info.time_label(), title=title))
+                                                                time_label=info.time_label(), title=title,
+                                                                measured=measured))
         note = f" (with the true {info.case.name} system)" if truth is not None and info.case is not None else ""
         print(f"[phs_torch] plot written to {written}{note}", flush=True)
     return out

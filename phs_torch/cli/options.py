@@ -23,6 +23,9 @@ SHARED_OPTIONS: list[tuple[str, Any, Any, str]] = [
      "(exact models only; wider bands); auto: laplace for a model of the one recipe (an identification file, or a "
      "checkpoint of model.recipe: robust) with a constant structure (as sample_identified), none otherwise"),
     ("num_features", int | None, None, "random Fourier features per sample, even (default: phs_torch.sampling's, 2048)"),
+    ("process_noise", bool, True,
+     "with samples, draw the model's learned equation error (process noise) with each H sample, when it has one "
+     "(a checkpoint with model.regression_noise); false: the band of the H samples alone"),
     ("method", str, "dopri5", "torchdiffeq ODE solver, e.g. dopri5, dopri8, rk4, euler"),
     ("rtol", float | None, None,
      "relative tolerance of the adaptive solver, > 0 (default: 1e-7 for the mean model, 1e-6 for the samples)"),
@@ -32,6 +35,10 @@ SHARED_OPTIONS: list[tuple[str, Any, Any, str]] = [
     ("out", str, None, "the output .npz file"),
     ("png", str | None, None, "the PNG (default: the output's name with .png)"),
     ("plot", bool, True, "write the PNG"),
+    ("overlay", str | None, None,
+     "a measured trajectory drawn over the plot: a trajectory file (t, x[, trajectory], .npz or .csv), or 'training' "
+     "(the checkpoint's training data)"),
+    ("overlay_trajectory", int, 0, "which trajectory of --overlay is drawn (0: the first)"),
     ("overwrite", bool, False, "replace the output files when they exist (default: refuse)"),
     ("progress", bool, True, "progress bars over simulated time"),
     ("num_threads", int | None, None, f"torch CPU threads (default: ${NUM_THREADS_ENV}, else 1 on machines with <= 2 cores)"),
@@ -69,7 +76,8 @@ def claimed(outputs: dict[str, Any]) -> Any:
 
 def parse_command(parser: ArgumentParser, argv: list[str] | None) -> tuple[dict[str, Any], dict[str, Any]]:
     """Parse ``argv``, apply the thread policy, and split the options into the command function's
-    keyword arguments and the outputs ``{out, png, plot, overwrite}`` (``out``/``png`` checked paths)."""
+    keyword arguments and the outputs ``{out, png, plot, overwrite, overlay, overlay_trajectory}`` (``out``/``png``
+    checked paths)."""
     options = parser.parse_args(argv).as_dict()
     options.pop("config", None)
     shared = take_shared(options)
@@ -78,5 +86,6 @@ def parse_command(parser: ArgumentParser, argv: list[str] | None) -> tuple[dict[
     except ValueError as err:
         raise ConfigError(str(err)) from None
     out, png = check_output_paths(shared.pop("out"), shared.pop("png"))
-    outputs = {"out": out, "png": png, "plot": shared.pop("plot"), "overwrite": shared.pop("overwrite")}
+    outputs = {"out": out, "png": png, "plot": shared.pop("plot"), "overwrite": shared.pop("overwrite"),
+               "overlay": shared.pop("overlay"), "overlay_trajectory": shared.pop("overlay_trajectory")}
     return {**options, **shared}, outputs

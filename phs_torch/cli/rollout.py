@@ -13,7 +13,11 @@ The ``.npz`` holds
 * ``lower``, ``upper`` ``(T, n)``: the pointwise ``(1 - level) / 2`` and ``(1 + level) / 2``
   quantiles over the sampled trajectories (equal to ``mean`` when ``num_samples`` is 0);
 * ``samples`` ``(T, S, n)``: the sampled trajectories (S = ``num_samples``; ``(T, 0, n)`` for 0);
-* ``x0``, ``level``, ``num_samples``.
+* ``band``: what the samples carry: ``H samples``, or ``H samples + process noise (...)`` for a model with a
+  learned equation error (``model.regression_noise``; ``--process_noise false`` leaves it out), also printed;
+* ``x0``, ``level``, ``num_samples``;
+* ``input_warning``: empty, or the warning given when ``--u`` leaves the training inputs' range
+  (:func:`~phs_torch.cli.integration.check_input_range`).
 
 With several initial states (``--x0 "[[-3, 0], [2, 1]]"``, B of them) a ``(B,)`` axis follows the
 sample axis: ``mean (T, B, n)``, ``samples (T, S, B, n)``. The PNG shows the first initial state,
@@ -35,8 +39,9 @@ from ..errors import ConfigError
 from ..lightning import load_phs_checkpoint
 from .checks import check_device, check_grid, check_memory, check_sampling, check_solver, check_states
 from .identify import inspect_model_file, rollout_identification
-from .integration import check_posterior, integrate, sample_options, true_trajectory, write_outputs
+from .integration import check_input_range, check_posterior, integrate, sample_options, true_trajectory, write_outputs
 from .options import build_parser, claimed, parse_command
+from .overlay import read_overlay
 
 __all__ = ["main", "rollout_checkpoint"]
 
@@ -71,7 +76,8 @@ def _prepare(ckpt_path: str, x0: Any, t_end: float, dt: float, t_start: float, u
         if u_t.shape != (info.m,) or not bool(torch.isfinite(u_t).all()):
             raise ConfigError(f"u: must be {info.m} finite number(s), one per input of this model (m = {info.m}); got {u!r}")
     check_memory(points, 1 if x0_t.dim() == 1 else x0_t.shape[0], info.n, num_samples, dev)
-    return {"solver": solver, "device": dev, "info": info, "x0": x0_t, "u": u_t}
+    outside = None if u_t is None else check_input_range(info, u_t, "u")
+    return {"solver": solver, "device": dev, "info": info, "x0": x0_t, "u": u_t, "input_warning": outside}
 
 
 def rollout_checkpoint(
@@ -91,6 +97,7 @@ def rollout_checkpoint(
     atol: float | None = None,
     device: str = "cpu",
     progress: bool = False,
+    process_noise: bool = True,
 ) -> RolloutResult:
     """Roll out a trained checkpoint from ``x0``; the arrays of the module docstring (plus, for the
     plot, ``truth (T, [B,] n)`` when the checkpoint's data came from a known system)."""
@@ -108,7 +115,7 @@ def rollout_checkpoint(
         result = integrate(module, info.model_states(checked["x0"]), info.model_time(t), model_u,
                            num_samples=num_samples, seed=seed, level=level,
                            sample_options=sample_options(structure_posterior, num_features),
-                           solver=checked["solver"], progress=progress)
+                           solver=checked["solver"], progress=progress, process_noise=process_noise)
     truth = true_trajectory(info, checked["x0"], t, u_t)
     arrays: RolloutResult = {
         "t": t.numpy(),
@@ -120,6 +127,8 @@ def rollout_checkpoint(
         "x0": checked["x0"].numpy(),
         "level": np.asarray(level),
         "num_samples": np.asarray(num_samples),
+        "band": np.asarray(result.band),
+        "input_warning": np.asarray(checked["input_warning"] or ""),
     }
     if truth is not None:
         arrays["truth"] = truth.numpy()
@@ -137,6 +146,10 @@ def main(argv: list[str] | None = None) -> Path:
     )
     options, outputs = parse_command(parser, argv)
     with claimed(outputs):
+        measured = None
+        if outputs["overlay"] is not None:  # checked before the work, also without a plot
+            measured = read_overlay(outputs["overlay"], outputs["overlay_trajectory"], inspect_model_file(options["ckpt_path"]))
         arrays = rollout_checkpoint(**options)
         return write_outputs(arrays, arrays, outputs["out"], outputs["png"], plot=outputs["plot"],
-                             info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="rollout")
+                             info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="rollout",
+                             measured=measured)
