@@ -31,12 +31,13 @@ from .banded import BandedJoint, banded_joint_posterior, posterior_reach
 from .estimate import DerivativeEstimate, assemble_estimate
 from .inputs import validated_trajectories
 from .joint import TimeGPJoint, joint_posterior, stationary_terms
-from .layout import segments
+from .layout import central_segment, segments
 
 __all__ = ["estimate_derivatives_matern"]
 
 _STARTS = (3.0, 10.0, 30.0)  # starting lengthscales, in sample steps
 _MAX_FIT_POINTS = 150
+_UNRESOLVED = 3.0  # a fitted noise variance above this multiple of the difference estimate: refit at a finer step
 _SEGMENT_STEP = 3  # windowed estimates: hyperparameters on segments of 3 x 150 points, every third one
 _SEGMENTS = 3
 _BAND_LENGTHSCALES = 3.0  # the band of the error model: 3 time-GP lengthscales (in sample steps), clamped
@@ -107,13 +108,45 @@ def _fit_matern(s: Tensor, y: Tensor, max_iter: int, kind: str = "matern52") -> 
     return p
 
 
+def difference_noise(y: Tensor, order: int = 3) -> Tensor:
+    r"""The noise variance of each component of ``y (n, N)`` (samples of a smooth signal plus white noise) from
+    its order-k differences, :math:`\mathrm{var}(\Delta^k y) / \binom{2k}{k}` (Rice 1984; Hall, Kay &
+    Titterington 1990): the signal adds to it, so on dense samples it bounds the noise from above."""
+    d = y
+    for _ in range(min(order, y.shape[-1] - 2)):
+        d = d[..., 1:] - d[..., :-1]
+    return d.var(-1) / math.comb(2 * order, order)
+
+
+def _fit_resolved(s: Tensor, y: Tensor, max_iter: int, kind: str) -> _Hyper:
+    """:func:`_fit_matern` on at most ``_MAX_FIT_POINTS`` points, every k-th of the trajectory. A component whose
+    fitted noise variance exceeds ``_UNRESOLVED`` times :func:`difference_noise` of all its points varies faster
+    than the k-th points resolve (the fit calls the signal between them noise): it is fitted again on every
+    (k/2)-th point of a central segment, until it is resolved or k = 1."""
+    N = s.numel()
+    step = -(-N // _MAX_FIT_POINTS)
+    p = _fit_matern(s[::step], y[:, ::step], max_iter, kind)
+    ceiling = _UNRESOLVED * difference_noise(y)
+    while step > 1:
+        unresolved = p.values()[2].detach() > ceiling
+        if not bool(unresolved.any()):
+            break
+        step = max(1, step // 2)
+        a, b = central_segment(N, _MAX_FIT_POINTS * step)
+        finer = _fit_matern(s[a:b:step], y[:, a:b:step], max_iter, kind)
+        with torch.no_grad():
+            for mine, theirs in zip(p.parameters(), finer.parameters()):
+                mine.copy_(torch.where(unresolved, theirs, mine))
+    return p
+
+
 def _fit_segments(s: Tensor, y: Tensor, max_iter: int, kind: str) -> _Hyper:
     """Hyperparameters of a long trajectory: a fit (:func:`_fit_matern`) on each of up to three contiguous
     segments of 450 points (every third point); per component the segment with the largest signal variance wins,
     as in :func:`~phs_torch.derivatives.estimate_derivatives_windowed` (a quiet stretch would over-smooth the rest)."""
     fits = []
     for a, b in segments(s.numel(), _SEGMENT_STEP * _MAX_FIT_POINTS, _SEGMENTS):
-        p = _fit_matern(s[a:b:_SEGMENT_STEP], y[:, a:b:_SEGMENT_STEP], max_iter, kind)
+        p = _fit_resolved(s[a:b], y[:, a:b], max_iter, kind)  # (every third point of 450)
         fits.append({k: v.detach().clone() for k, v in p.state_dict().items()})
     best = torch.stack([f["log_sf2"] for f in fits]).argmax(0)
     out = _Hyper(y.shape[0], 1.0, s.dtype, s.device)
@@ -160,8 +193,7 @@ def estimate_derivatives_matern(t: Any, x: Any, *, max_iter: int = 100, dtype: t
         mu, sd = xk.mean(0), xk.std(0)
         sd = torch.where(sd > 0, sd, torch.ones_like(sd))
         s, y = (tk - tk[0]) / T, ((xk - mu) / sd).mT.contiguous()
-        step = -(-s.numel() // _MAX_FIT_POINTS)
-        p = _fit_matern(s[::step], y[:, ::step], max_iter, kind)
+        p = _fit_resolved(s, y, max_iter, kind)
         with torch.no_grad():
             ell, sf2, s2, c = p.values()
             post = joint_posterior(kind, s, y, ell, sf2, s2, c)
@@ -197,8 +229,7 @@ def _windowed(ts: list[Tensor], xs: list[Tensor], max_iter: int, kind: str, wind
             s2, c = h["noise"] / sd.square(), (h["mean"] - mu) / sd
         else:
             if N <= window:
-                step = -(-N // _MAX_FIT_POINTS)
-                p = _fit_matern(s[::step], y[:, ::step], max_iter, kind)
+                p = _fit_resolved(s, y, max_iter, kind)
             else:
                 p = _fit_segments(s, y, max_iter, kind)
             ell, sf2, s2, c = (v.detach() for v in p.values())
