@@ -15,7 +15,9 @@ squared derivative error over the posterior variance has medians 0.46-0.53 (Mate
 Recipe (measured on the generalisation suite, ``experiments/generalisation.py``, docs/generalisation.md): fit an SE time-GP on at most 150 points per
 trajectory from three lengthscale starts (3, 10, 30 sample steps; the best per component), then the
 Matern-5/2 lengthscale, signal variance and mean from the SE values with the SE noise variance held
-(the Matern's own noise estimate absorbs the harmonics as noise). The posterior is exact on all
+(the Matern's own noise estimate absorbs the harmonics as noise); a component whose fitted noise variance
+exceeds three times the difference estimate of all its points (:func:`difference_noise`) is not resolved by the
+thinned points and is fitted again on a finer step of a central segment. The posterior is exact on all
 points: :math:`O(N_k^3)` per trajectory.
 """
 
