@@ -1,79 +1,217 @@
-r"""Silverbox: is the equation-error fit the cause of the free-run error? A diagnosis, and the refinement.
+r"""Silverbox: is the equation-error fit the cause of the free-run error? The effects separated.
 
-1. The case study's model (``experiments/silverbox.py``: windowed time-GP, M = 64, kinetic prior mean, AR(2)
-   equation error, collapsed bound) on the first ``--rows`` training rows.
-2. The simulation RMSE of windows of L samples of the training record started from the time-GP's smoothed
-   states (:func:`phs_torch.training.refine.shooting_windows`): if the vector field's small biases accumulated,
-   it would grow with L.
-3. Where the validation realisation's free-run residual lives in frequency.
-4. The simulation-error refinement (:func:`phs_torch.training.refine_simulation`, windows of ``--window``
-   samples) and the validation RMSE before and after.
+All on the case study's model (``experiments/silverbox.py``: windowed time-GP, M = 64, kinetic prior mean,
+collapsed bound) fitted to the first ``--rows`` training rows; every figure is the validation realisation's
+free-run RMSE (realisation 10 after its first 400 samples, simulated from rest) unless a table says otherwise.
 
-Run:  python experiments/silverbox_refine.py             (20,000 training rows, ~6 min on 1 thread)
+1. Equation error only, with the AR(2) equation error and with white (per-row) equation error.
+2. + the simulation-error refinement (:func:`phs_torch.training.refine_simulation`) with windows of L = 4, 16,
+   64, 256 samples (the same number of window samples per Adam step, ``--samples`` = L x windows per step).
+3. Where the error comes from:
+
+   a. windows of L samples of the training record simulated from the time-GP's smoothed states and from
+      least-squares start states (each window's start fitted to its own measured output, Gauss-Newton on
+      the 2 start components): with the start states' error removed, does the error grow with L?
+   b. is the free-run residual predictable from the input? Linear-in-parameters corrections (causal FIR
+      filters of K lags of u; of u, y, y^2, y^3 and u y) fitted by ridge least squares to the free-run
+      residual of the TRAINING rows and applied to the validation realisation's: what a missing
+      input-dependent term, a wrong nonlinearity or a state-dependent gain could explain;
+   c. the residual's power by frequency band and its RMSE by the measured |y - y*| quartile (held-out
+      amplitude ranges of the validation realisation).
+
+Run:  python experiments/silverbox_refine.py     (20,000 training rows, 1 thread, ~25 min)
+      python experiments/silverbox_refine.py --rows 4000 --steps 3 --lengths 16     (a smoke test)
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import time
 import warnings
 
 import numpy as np
 import torch
+from torch import Tensor
 
 import silverbox as case
+from phs_torch import VariationalPHSModel, fit_collapsed
+from phs_torch.data import PHSData
 from phs_torch.dynamics import RecordedInput
+from phs_torch.models import KineticEnergy, linear_start
+from phs_torch.noise import RegressionNoise
 from phs_torch.systems.silverbox import load_silverbox
-from phs_torch.training.refine import refine_simulation, shooting_windows, window_rmse
+from phs_torch.training.refine import ShootingWindows, refine_simulation, shooting_windows, simulate_windows
+
+TRANSIENT = 400  # samples left out of every free-run score (the initial state decays in ~300)
 
 
+def fit(data: PHSData, ar: bool) -> tuple[VariationalPHSModel, RegressionNoise, float]:
+    """The case study's fit with the AR(2) equation error (``ar``) or a white learned variance per row."""
+    if ar:
+        model, noise, info = case.fit_gpphs(data)
+        return model, noise, info["train_seconds"]
+    structure = case.silverbox_structure()
+    residuals = linear_start(structure, data)
+    noise = RegressionNoise(2)
+    noise.initialize_from_residuals(residuals)
+    model = VariationalPHSModel.from_data(data, structure, case.NUM_INDUCING, hamiltonian_mean=KineticEnergy(2, [1]),
+                                          learn_inducing_locations=False)
+    start = time.perf_counter()
+    fit_collapsed(model, data, regression_noise=noise, max_iter=200)
+    return model, noise, time.perf_counter() - start
+
+
+def free_run(model: VariationalPHSModel, units, t: Tensor, u: Tensor) -> Tensor:
+    """The posterior-mean model's output ``(T,)`` (V) simulated from rest with the recorded input ``u (T,)``."""
+    tau, w = units.time(t - t[0]), units.inputs(u[:, None])
+    step = {"method": "rk4", "options": {"step_size": float(tau[1] - tau[0]) / case.SUBSTEPS}}
+    model.eval()
+    x0 = case.equilibrium(model, w[0])
+    with torch.no_grad():
+        traj = model.rollout(x0, tau, u=RecordedInput(tau, w), **step)
+    return units.positions(traj)[:, 0]
+
+
+def rms_mv(r: np.ndarray | Tensor) -> float:
+    return float(np.sqrt(np.mean(np.asarray(r) ** 2)) * 1e3)
+
+
+# ---------------------------------------------------------------------------------------------- 3a
+def window_errors(model: VariationalPHSModel, windows: ShootingWindows, iterations: int = 3) -> tuple[float, float]:
+    """RMS output error (model units) of all windows over all their L samples, from the smoothed start states
+    and from least-squares start states (per window, Gauss-Newton with a finite-difference sensitivity)."""
+    model.eval()
+    index = torch.arange(windows.num_windows)
+    weights = model._pseudo_weights()
+    measured = windows.outputs[:, :, 0]  # (W, L)
+
+    def outputs(starts: Tensor) -> Tensor:
+        moved = copy.copy(windows)
+        moved.start_state = starts
+        with torch.no_grad():
+            return simulate_windows(model, moved, index, weights, substeps=case.SUBSTEPS)[:, :, 0].T  # (W, L)
+
+    starts = windows.start_state.clone()
+    smoothed = float((outputs(starts) - measured).square().mean().sqrt())
+    h = 1e-4
+    for _ in range(iterations):
+        base = outputs(starts)
+        sensitivity = torch.stack([(outputs(starts + h * e) - base) / h for e in torch.eye(2, dtype=starts.dtype)], -1)
+        residual = (measured - base).unsqueeze(-1)  # (W, L, 1)
+        JtJ = sensitivity.transpose(1, 2) @ sensitivity
+        starts = starts + torch.linalg.solve(JtJ, sensitivity.transpose(1, 2) @ residual).squeeze(-1)
+    fitted = float((outputs(starts) - measured).square().mean().sqrt())
+    return smoothed, fitted
+
+
+# ---------------------------------------------------------------------------------------------- 3b
+def lagged(columns: list[np.ndarray], lags: int) -> np.ndarray:
+    """``(T, len(columns) lags)``: each column delayed by 0 .. lags - 1 samples (zeros before the start)."""
+    T = columns[0].size
+    out = np.zeros((T, len(columns) * lags))
+    for c, col in enumerate(columns):
+        for k in range(lags):
+            out[k:, c * lags + k] = col[: T - k]
+    return out
+
+
+def features(kind: str, u: np.ndarray, y: np.ndarray, lags: int) -> np.ndarray:
+    """The regressors of a correction: ``u`` (FIR of the input) or ``u,y,nl`` (FIR of u, the simulated y and
+    y^2, y^3, u y; all centred and scaled by the training record's)."""
+    return lagged([u] if kind == "u" else [u, y, y**2, y**3, u * y], lags)
+
+
+def correction_rmse(train: tuple[np.ndarray, np.ndarray, np.ndarray], val: tuple[np.ndarray, np.ndarray, np.ndarray],
+                    kind: str, lags: int, ridge: float = 1e-6) -> float:
+    """The validation residual's RMS (mV) after the correction fitted to the training residual; each tuple is
+    (input, simulated y, residual) standardised by the training record's input and output."""
+    A = features(kind, train[0], train[1], lags)[TRANSIENT:]
+    b = train[2][TRANSIENT:]
+    scale = np.sqrt((A**2).mean(0)) + 1e-12
+    A = A / scale
+    coef = np.linalg.solve(A.T @ A + ridge * A.shape[0] * np.eye(A.shape[1]), A.T @ b)
+    Av = features(kind, val[0], val[1], lags) / scale
+    return rms_mv((val[2] - Av @ coef)[TRANSIENT:])
+
+
+# ---------------------------------------------------------------------------------------------- main
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--rows", type=int, default=20000, help="training rows (the first ones)")
-    parser.add_argument("--window", type=int, default=32, help="refinement window length (samples)")
+    parser.add_argument("--lengths", type=int, nargs="+", default=[4, 16, 64, 256], help="refinement window lengths")
+    parser.add_argument("--samples", type=int, default=4096, help="window samples per Adam step (L x windows)")
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--lr", type=float, default=1e-2)
-    parser.add_argument("--batch", type=int, default=128, help="windows per step")
+    parser.add_argument("--lags", type=int, default=64, help="FIR lags of the residual corrections (3b)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore", category=UserWarning)
     sb = load_silverbox()
     data = case.train_data(sb, args.rows)
-    model, noise, info = case.fit_gpphs(data)
-    print("fit", info, flush=True)
     units = data.units
-    val, score = sb.validation, slice(sb.score.start - sb.validation.start, None)
-    t_val = torch.as_tensor(sb.t[val] - sb.t[val][0])
-    u_val, y_val = torch.as_tensor(sb.u[val]), torch.as_tensor(sb.y[val])
-    tau, w = units.time(t_val), units.inputs(u_val[:, None])
-    step = {"method": "rk4", "options": {"step_size": float(tau[1] - tau[0]) / case.SUBSTEPS}}
+    val = sb.validation
+    t_val, u_val, y_val = (torch.as_tensor(a[val]) for a in (sb.t, sb.u, sb.y))
+    t_tr, u_tr, y_tr = (torch.as_tensor(a[: args.rows]) for a in (sb.t, sb.u, sb.y))
 
-    def validation() -> tuple[float, np.ndarray]:
-        model.eval()
-        traj = model.rollout(case.equilibrium(model, w[0]), tau, u=RecordedInput(tau, w), **step)
-        residual = (y_val - units.positions(traj)[:, 0])[score].numpy()
-        return float(np.sqrt((residual**2).mean()) * 1e3), residual
+    def score(model) -> float:
+        return rms_mv((y_val - free_run(model, units, t_val, u_val))[TRANSIENT:])
 
-    before, residual = validation()
-    print(f"validation RMSE, equation error only: {before:.3f} mV", flush=True)
-    print("| window length L [samples] | windows | simulation RMSE [mV] |\n|---|---|---|")
-    for L in (2, 4, 8, 16, 32, 64, 128, 256):
-        windows = shooting_windows(data, L, stride=max(L, 64))
-        rmse = window_rmse(model, windows, substeps=case.SUBSTEPS) * units.position_scale * 1e3
-        print(f"| {L} | {windows.num_windows} | {rmse:.3f} |", flush=True)
+    rows: list[tuple[str, str, str, str]] = []  # (variant, validation mV, windows before -> after mV, seconds)
+    scale_mv = units.position_scale * 1e3
+    models = {}
+    for ar in (True, False):
+        name = "AR(2) equation error" if ar else "white equation error"
+        model, noise, seconds = fit(data, ar)
+        models[ar] = model
+        rows.append((f"{name}: equation error only", f"{score(model):.3f}", "-", f"{seconds:.0f}"))
+        print(rows[-1], flush=True)
+        for L in (args.lengths if ar else [args.lengths[len(args.lengths) // 2]]):
+            refined, refined_noise = copy.deepcopy(model), copy.deepcopy(noise)
+            result = refine_simulation(refined, data, window_length=L, windows_per_batch=max(1, args.samples // L),
+                                       steps=args.steps, lr=args.lr, regression_noise=refined_noise,
+                                       substeps=case.SUBSTEPS)
+            rows.append((f"{name}: + refinement, L = {L}", f"{score(refined):.3f}",
+                         f"{result.rmse_before * scale_mv:.3f} -> {result.rmse_after * scale_mv:.3f}",
+                         f"{result.seconds:.0f}"))
+            print(rows[-1], flush=True)
+    print("\n| model | validation RMSE [mV] | windows' RMSE before -> after [mV] | seconds |\n|---|---|---|---|")
+    for row in rows:
+        print("| " + " | ".join(row) + " |")
+
+    model = models[True]
+    print("\n| window length L [samples] | windows | from smoothed states [mV] | from least-squares starts [mV] |\n"
+          "|---|---|---|---|")
+    for L in (16, 64, 256, 1024):
+        windows = shooting_windows(data, L, stride=max(L, 128))
+        smoothed, fitted = window_errors(model, windows)
+        print(f"| {L} | {windows.num_windows} | {smoothed * scale_mv:.3f} | {fitted * scale_mv:.3f} |", flush=True)
+
+    sim_tr, sim_val = free_run(model, units, t_tr, u_tr), free_run(model, units, t_val, u_val)
+    u0, us = float(u_tr.mean()), float(u_tr.std())
+    y0, ys = float(y_tr.mean()), float(y_tr.std())
+    train = ((u_tr.numpy() - u0) / us, (sim_tr.numpy() - y0) / ys, (y_tr - sim_tr).numpy())
+    valid = ((u_val.numpy() - u0) / us, (sim_val.numpy() - y0) / ys, (y_val - sim_val).numpy())
+    print(f"\ntraining rows' free-run RMSE {rms_mv(train[2][TRANSIENT:]):.3f} mV, validation {rms_mv(valid[2][TRANSIENT:]):.3f} mV")
+    print("| correction of the free-run residual (fitted on the training rows) | validation RMSE [mV] |\n|---|---|")
+    print(f"| none | {rms_mv(valid[2][TRANSIENT:]):.3f} |")
+    for kind, label in (("u", f"FIR of u, {args.lags} lags"), ("u,y,nl", f"FIR of u, y, y^2, y^3, u y, {args.lags} lags each")):
+        print(f"| {label} | {correction_rmse(train, valid, kind, args.lags):.3f} |", flush=True)
+
+    residual = valid[2][TRANSIENT:]
     spectrum = np.abs(np.fft.rfft(residual * np.hanning(residual.size))) ** 2
     f = np.fft.rfftfreq(residual.size, 1 / sb.fs)
-    print("| band [Hz] | share of the residual's power |\n|---|---|")
+    print("\n| band [Hz] | share of the residual's power |\n|---|---|")
     for lo, hi in [(0, 20), (20, 60), (60, 80), (80, 120), (120, 200), (200, 306)]:
         inside = (f >= lo) & (f < hi)
         print(f"| {lo}-{hi} | {100 * spectrum[inside].sum() / spectrum.sum():.1f} % |")
-    start = time.perf_counter()
-    result = refine_simulation(model, data, window_length=args.window, windows_per_batch=args.batch, steps=args.steps,
-                               lr=args.lr, regression_noise=noise)
-    after, _ = validation()
-    scale = units.position_scale * 1e3
-    print(f"refinement ({time.perf_counter() - start:.0f} s): windows {result.rmse_before * scale:.3f} -> "
-          f"{result.rmse_after * scale:.3f} mV; validation {before:.3f} -> {after:.3f} mV")
+    measured = y_val.numpy()[TRANSIENT:]
+    amplitude = np.abs(measured - np.median(measured))
+    edges = np.quantile(amplitude, [0, 0.25, 0.5, 0.75, 1.0])
+    print("\n| measured |y - median| quartile [mV] | residual RMSE [mV] |\n|---|---|")
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        inside = (amplitude >= lo) & (amplitude <= hi)
+        print(f"| {lo * 1e3:.0f}-{hi * 1e3:.0f} | {rms_mv(residual[inside]):.3f} |")
 
 
 if __name__ == "__main__":

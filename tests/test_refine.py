@@ -1,13 +1,16 @@
 """Simulation-error refinement (phs_torch.training.refine): the batched window simulation against a
 hand-written loop of single windows, the explicit q(v)'s equation-error ELBO at the collapsed optimum
-against the collapsed bound, the fast posterior-mean field against the model's own, and a known forced
+against the collapsed bound, the fast posterior-mean field against the model's own, a known forced
 Duffing oscillator fitted and refined: learned damping and gain within 10 % of the truth and the windows'
-simulation error not larger than before."""
+simulation error not larger than before; and the config's ``model.refine`` (configs/silverbox.yaml on its first
+400 samples): the checkpoint holds exactly the refined posterior, the one refine_simulation gives by hand."""
 
 from __future__ import annotations
 
 import copy
 import math
+import warnings
+from pathlib import Path
 
 import pytest
 import torch
@@ -15,6 +18,9 @@ from torchdiffeq import odeint
 
 from phs_torch import (DiagonalDissipation, InputMatrix, KineticEnergy, PHSStructure, VariationalPHSModel, fit_collapsed,
                        prepare_data)
+from phs_torch.cli import run
+from phs_torch.errors import ConfigError
+from phs_torch.lightning import ExactPHSLightningModule, VariationalPHSLightningModule, load_phs_checkpoint
 from phs_torch.training.collapsed import collapsed_bound
 from phs_torch.training.refine import (
     _ExplicitVariational,
@@ -134,3 +140,65 @@ def test_bad_arguments_are_named(duffing, fitted):
         refine_simulation(copy.deepcopy(fitted), duffing, windows_per_batch=0)
     with pytest.raises(ValueError, match="`length`"):
         shooting_windows(duffing, 10_000)
+
+
+# ---------------------------------------------------------------------------------------------- the config's hook
+SILVERBOX = str(Path(__file__).resolve().parents[1] / "configs" / "silverbox.yaml")
+SPEC = {"n": 2, "J": [[0, 1], [-1, 0]], "R": {"diagonal": [0, 0.1]}, "G": [[0], [1]]}
+REFINE = "{window_length: 16, windows_per_batch: 8, steps: 4, lr: 0.01}"
+
+
+def _silverbox_fit(tmp: Path, *extra: str):
+    """``phs-torch fit --config silverbox.yaml`` on its first 400 samples (15 L-BFGS iterations) in ``tmp``."""
+    args = ["fit", "--config", SILVERBOX, "--data.first_points", "400", "--model.max_iter", "15",
+            "--trainer.enable_progress_bar", "false", "--trainer.enable_model_summary", "false", *extra]
+    with pytest.MonkeyPatch.context() as mp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        mp.chdir(tmp)
+        cli = run(args)
+    return cli, tmp / "outputs" / "silverbox" / "version_0" / "checkpoints" / "silverbox.ckpt"
+
+
+def test_a_config_with_refine_stores_the_refined_posterior_in_its_checkpoint(tmp_path):
+    """The config's ``model.refine`` runs refine_simulation after the equation-error fit: its checkpoint (written
+    by the fit's ModelCheckpoint) holds exactly the refined values, which are those of refine_simulation applied
+    by hand to the checkpoint of the same fit without refine, and differ from the unrefined ones."""
+    (tmp_path / "plain").mkdir()
+    (tmp_path / "refined").mkdir()
+    plain_cli, plain_ckpt = _silverbox_fit(tmp_path / "plain")
+    refined_cli, refined_ckpt = _silverbox_fit(tmp_path / "refined", "--model.refine", REFINE)
+    module = refined_cli.model
+    assert module.refinement is not None and module.refinement["steps"] == 4
+    # the checkpoint round-trips the refined module exactly (state, the refinement's record, predictions)
+    loaded = load_phs_checkpoint(refined_ckpt)
+    state, saved = module.state_dict(), loaded.state_dict()
+    assert state.keys() == saved.keys()
+    for key, value in state.items():
+        assert torch.equal(value, saved[key]), key
+    assert loaded.refinement == module.refinement
+    assert loaded.hparams.refine == {"window_length": 16, "windows_per_batch": 8, "steps": 4, "lr": 0.01}
+    x = torch.tensor([[0.5, 0.0], [-0.5, 1.0], [1.2, -0.7]], dtype=D64)
+    assert torch.equal(loaded.predict_derivative(x), module.predict_derivative(x))
+    # independently: the same refinement by hand on the unrefined checkpoint gives the same values
+    by_hand = load_phs_checkpoint(plain_ckpt)
+    unrefined = {k: v.clone() for k, v in by_hand.state_dict().items()}
+    result = refine_simulation(by_hand.model, plain_cli.datamodule.train_data, window_length=16, windows_per_batch=8,
+                               steps=4, lr=0.01, regression_noise=by_hand.regression_noise)
+    assert result.rmse_before == pytest.approx(module.refinement["rmse_before"], rel=1e-10)
+    assert result.rmse_after == pytest.approx(module.refinement["rmse_after"], rel=1e-10)
+    moved = 0
+    for key, value in by_hand.state_dict().items():
+        torch.testing.assert_close(saved[key], value, rtol=1e-9, atol=1e-12, msg=key)
+        moved += not torch.equal(unrefined[key], value)
+    assert moved >= 3  # q(v)'s mean, its factor and the learnable entries / noise moved
+
+
+def test_the_refine_block_is_checked_before_any_data_are_read():
+    with pytest.raises(ConfigError, match="model.refine.steps: must be an int >= 1"):
+        VariationalPHSLightningModule(SPEC, recipe="paper", refine={"steps": 0})
+    with pytest.raises(ConfigError, match=r"model.refine: unknown setting\(s\) \['window'\]"):
+        VariationalPHSLightningModule(SPEC, recipe="paper", refine={"window": 8})
+    with pytest.raises(ConfigError, match="model.refine.lr: must be a positive number"):
+        ExactPHSLightningModule(SPEC, recipe="paper", refine={"lr": 0})
+    with pytest.raises(ConfigError, match="model.recipe: paper"):
+        VariationalPHSLightningModule(SPEC, refine={"steps": 3})

@@ -27,6 +27,7 @@ from ..models import hyperparameter_values
 from ..sampling import HamiltonianSamples, sample_hamiltonians
 from ..structure import PHSStructure, build_structure, validate_structure_spec
 from .one_recipe import recipe_checks
+from .refinement import RefineSettings, run_refinement
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_KEY", "PHSLightningModule", "evaluation_step"]
 
@@ -67,6 +68,8 @@ class PHSLightningModule(pl.LightningModule):
         self._pending_initial_fit: PHSData | None = None  # see setup / on_fit_start
         self._recipe_state: dict[str, Any] | None = None  # the one recipe's problem, pre-fit Jacobian and values
         self.fit_warnings: list[str] = []
+        self.refine_settings: RefineSettings | None = None  # model.refine (phs_torch.lightning.refinement)
+        self.refinement: dict[str, float] | None = None  # what the refinement did (kept in the checkpoint)
 
     # ------------------------------------------------------------------ subclass API
     def build_model(self, data: PHSData) -> nn.Module:
@@ -162,6 +165,11 @@ class PHSLightningModule(pl.LightningModule):
         self._pending_initial_fit = data
 
     def on_fit_start(self) -> None:
+        if self.refine_settings is not None and self._trainer is not None and (
+                self.trainer.max_epochs is None or self.trainer.max_epochs < 1 or self.trainer.max_steps != -1):
+            raise ConfigError("model.refine: runs after the last epoch, so the fit must end by trainer.max_epochs (a "
+                              f"positive int; got {self.trainer.max_epochs!r}) with trainer.max_steps unset "
+                              f"(got {self.trainer.max_steps!r})")
         data, self._pending_initial_fit = self._pending_initial_fit, None
         if data is not None:
             self.initial_fit(data)
@@ -176,6 +184,19 @@ class PHSLightningModule(pl.LightningModule):
         # train on its predictive distribution (exact) or on stale cached factors (variational).
         self._require_model().train()
 
+    def refine_after_last_epoch(self) -> None:
+        """With ``model.refine``: once the last epoch is done, the simulation-error refinement of the model on the
+        training data (:func:`~phs_torch.lightning.refinement.run_refinement`), logged as ``refine/*``. Subclasses
+        call it first in ``on_train_epoch_end`` (before the checkpoint callback writes the epoch's checkpoint)."""
+        if self.refine_settings is None or self.current_epoch + 1 < self.trainer.max_epochs:
+            return
+        data = getattr(self.trainer.datamodule, "train_data", None)
+        if not isinstance(data, PHSData):
+            raise RuntimeError("model.refine: the refinement needs the training data of a PHSDataModule")
+        with torch.inference_mode(False), torch.enable_grad():
+            self.refinement = run_refinement(self, data, self.refine_settings)
+        self.log_dict({f"refine/{k}": torch.tensor(v, dtype=torch.float64) for k, v in self.refinement.items()})
+
     # ------------------------------------------------------------------ checkpoints
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         self._require_model()
@@ -185,6 +206,8 @@ class PHSLightningModule(pl.LightningModule):
             "class_path": f"{cls.__module__}.{cls.__qualname__}",
             **self.checkpoint_payload(),
         }
+        if self.refinement is not None:
+            checkpoint[CHECKPOINT_KEY]["refinement"] = dict(self.refinement)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         payload = checkpoint.get(CHECKPOINT_KEY)
@@ -195,6 +218,7 @@ class PHSLightningModule(pl.LightningModule):
             raise ConfigError(f"ckpt_path: unsupported {CHECKPOINT_KEY} checkpoint format {payload.get('format')!r} "
                               f"(this version reads format {CHECKPOINT_FORMAT})")
         self._pending_initial_fit = None  # the checkpoint's state replaces any initial fit
+        self.refinement = payload.get("refinement")
         self.restore_model(payload)
 
     # ------------------------------------------------------------------ shared prediction interface

@@ -48,6 +48,7 @@ from ..training import (
 )
 from .base import PHSLightningModule
 from .one_recipe import check_recipe_settings, recipe_problem
+from .refinement import refine_settings
 from .progress import EvaluationBar
 
 __all__ = ["ExactPHSLightningModule"]
@@ -72,6 +73,8 @@ class ExactPHSLightningModule(PHSLightningModule):
         derivative_noise, learn_additional_noise: the paper recipe's noise: the derivative estimator's
             variances as fixed heteroscedastic noise (plus a learned homoscedastic part with
             ``learn_additional_noise``); else one learned i.i.d. noise.
+        refine: the simulation-error refinement after the last epoch (:mod:`phs_torch.lightning.refinement`; the
+            paper recipe), e.g. ``{window_length: 32, steps: 60}``; None: none.
     """
 
     model: ExactPHSModel | None
@@ -92,6 +95,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         degree: int = 4,
         warn_rel_std: float = 0.25,
         disagreement: float = 3.0,
+        refine: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(structure)
         check_recipe_settings(recipe, start, noise, coarse_points)
@@ -99,6 +103,7 @@ class ExactPHSLightningModule(PHSLightningModule):
             raise ConfigError(f"model.max_iter: must be a positive int; got {max_iter}")
         if lr <= 0:
             raise ConfigError(f"model.lr: must be positive; got {lr}")
+        self.refine_settings = refine_settings(refine, recipe)
         self.save_hyperparameters()
         self.automatic_optimization = False  # one L-BFGS step per epoch, driven by training_step
         self.evaluations = 0  # loss evaluations in this process: the first fit's and the training steps'
@@ -204,6 +209,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         return loss.detach()
 
     def on_train_epoch_end(self) -> None:
+        self.refine_after_last_epoch()
         model = self._require_model()
         with torch.no_grad():
             loss = float(exact_mll_loss(model))

@@ -62,6 +62,7 @@ from ..training import (
 )
 from .base import PHSLightningModule
 from .one_recipe import check_recipe_settings, recipe_problem
+from .refinement import refine_settings
 
 __all__ = ["VariationalPHSLightningModule"]
 
@@ -103,6 +104,9 @@ class VariationalPHSLightningModule(PHSLightningModule):
             (``n`` is the structure's; ``collapsed`` mode only).
         linear_start: start the learnable G entries and diagonal R entries (and the regression noise) from
             the least-squares linear model of the data (:func:`phs_torch.models.linear_start`).
+        refine: the simulation-error refinement after the last epoch, e.g. ``{window_length: 32,
+            windows_per_batch: 128, steps: 60, lr: 0.01}`` (:mod:`phs_torch.lightning.refinement`; the paper
+            recipe; with a ``regression_noise`` that noise is refined too); None: none.
     """
 
     model: VariationalPHSModel | None
@@ -133,6 +137,7 @@ class VariationalPHSLightningModule(PHSLightningModule):
         disagreement: float = 3.0,
         window: int = 256,
         band: int | None = None,
+        refine: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(structure)
         check_recipe_settings(recipe, start, noise, coarse_points)
@@ -183,6 +188,7 @@ class VariationalPHSLightningModule(PHSLightningModule):
             self.regression_noise = None if regression_noise is None else RegressionNoise.from_spec({"n": n, **regression_noise})
         except (TypeError, ValueError) as err:
             raise ConfigError(f"model.regression_noise: {err}") from err
+        self.refine_settings = refine_settings(refine, recipe)
         self.save_hyperparameters()
         self.hparams.fit_mode = fit_mode
         self.automatic_optimization = variational_distribution == "cholesky" or fit_mode == "collapsed"
@@ -374,6 +380,7 @@ class VariationalPHSLightningModule(PHSLightningModule):
         return values
 
     def on_train_epoch_end(self) -> None:
+        self.refine_after_last_epoch()
         values = self.learned_values()
         self.log_dict({k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}, sync_dist=True)
 
