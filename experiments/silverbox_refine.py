@@ -63,13 +63,16 @@ def fit(data: PHSData, ar: bool) -> tuple[VariationalPHSModel, RegressionNoise, 
 
 
 def free_run(model: VariationalPHSModel, units, t: Tensor, u: Tensor) -> Tensor:
-    """The posterior-mean model's output ``(T,)`` (V) simulated from rest with the recorded input ``u (T,)``."""
+    """The posterior-mean model's output ``(T,)`` (V) simulated from rest with the recorded input ``u (T,)``: one
+    window of the whole record (the refinement's fast posterior-mean field, RK4 with ``SUBSTEPS`` steps a sample)."""
     tau, w = units.time(t - t[0]), units.inputs(u[:, None])
-    step = {"method": "rk4", "options": {"step_size": float(tau[1] - tau[0]) / case.SUBSTEPS}}
     model.eval()
     x0 = case.equilibrium(model, w[0])
+    record = ShootingWindows(tau[:1] * 0, x0[None], torch.zeros(1, tau.shape[0], 1, dtype=tau.dtype), [0], tau,
+                             RecordedInput(tau, w))
     with torch.no_grad():
-        traj = model.rollout(x0, tau, u=RecordedInput(tau, w), **step)
+        traj = simulate_windows(model, record, torch.zeros(1, dtype=torch.long), model._pseudo_weights(),
+                                substeps=case.SUBSTEPS)[:, 0]
     return units.positions(traj)[:, 0]
 
 
@@ -78,7 +81,7 @@ def rms_mv(r: np.ndarray | Tensor) -> float:
 
 
 # ---------------------------------------------------------------------------------------------- 3a
-def window_errors(model: VariationalPHSModel, windows: ShootingWindows, iterations: int = 3) -> tuple[float, float]:
+def window_errors(model: VariationalPHSModel, windows: ShootingWindows, iterations: int = 2) -> tuple[float, float]:
     """RMS output error (model units) of all windows over all their L samples, from the smoothed start states
     and from least-squares start states (per window, Gauss-Newton with a finite-difference sensitivity)."""
     model.eval()

@@ -22,8 +22,11 @@ from phs_torch.cli import run
 from phs_torch.errors import ConfigError
 from phs_torch.lightning import ExactPHSLightningModule, VariationalPHSLightningModule, load_phs_checkpoint
 from phs_torch.training.collapsed import collapsed_bound
+from phs_torch.dynamics import PHSVectorField
 from phs_torch.training.refine import (
     _ExplicitVariational,
+    _FastVectorField,
+    _TabulatedSignal,
     _PosteriorMeanDrift,
     _equation_statistics,
     expected_log_likelihood,
@@ -101,6 +104,26 @@ def test_fast_field_equals_the_models_field(fitted):
     with torch.no_grad():
         scale = float(model._pseudo_cross(x, "derivative").abs().max()) * float(weights.abs().sum())
         assert torch.allclose(drift(x), model._model_drift(x), atol=1e-12 * max(scale, 1.0))
+
+
+def test_fast_vector_field_equals_the_librarys_field_on_and_off_the_stage_grid(duffing, fitted):
+    """The fast field (J - R and G formed once, the input tabulated at the 3/8-rule stage times) against
+    PHSVectorField with the model's own drift and the spline input, at stage times and between them."""
+    model = copy.deepcopy(fitted).eval()
+    windows = shooting_windows(duffing, 10, stride=5)
+    start = windows.start_time[torch.tensor([1, 4, 9])]
+    step = float(windows.grid[1]) / 2
+    fast = _FastVectorField(_PosteriorMeanDrift(model, model._pseudo_weights()), model.structure.G.matrix(),
+                            _TabulatedSignal(windows.signal, start, step, float(windows.grid[-1])))
+    library = PHSVectorField(lambda x: model._model_drift(x), model.structure,
+                             lambda s: windows.signal(start + s))
+    x = torch.randn(3, 2, generator=torch.Generator().manual_seed(5), dtype=D64)
+    with torch.no_grad():
+        drift = fast.drift(x)  # (the closed form against the model's drift: agree to ~1e-8 relative, rounding)
+        torch.testing.assert_close(drift, model._model_drift(x), rtol=1e-7, atol=1e-10)
+        for s in (0.0, step / 3, 2 * step / 3, 7 * step, 0.37 * step, float(windows.grid[-1])):
+            s = torch.tensor(s, dtype=D64)
+            torch.testing.assert_close(fast(s, x) - drift, library(s, x) - model._model_drift(x), rtol=1e-12, atol=1e-12)
 
 
 def test_explicit_elbo_at_the_optimum_is_the_collapsed_bound(duffing, fitted):

@@ -190,6 +190,27 @@ class _ShiftedSignal:
         return self.signal(self.start + s)
 
 
+class _TabulatedSignal(_ShiftedSignal):
+    """:class:`_ShiftedSignal` with the input tabulated at the stage times of torchdiffeq's fixed-step ``rk4``
+    (the 3/8 rule: stages at :math:`t_0 + j h / 3`) over a window of ``duration``: one spline evaluation of all
+    ``(B, 3 D / h + 1)`` stage times instead of one per stage; a time off that grid falls back to the spline.
+    (Written here because torchdiffeq evaluates an input callable per stage and has no tabulated inputs.)"""
+
+    def __init__(self, signal: RecordedInput, start: Tensor, step: float, duration: float) -> None:
+        super().__init__(signal, start)
+        self.unit = step / 3.0
+        count = int(round(duration / self.unit)) + 1
+        s = torch.arange(count, dtype=start.dtype, device=start.device) * self.unit
+        self.table = signal((start[:, None] + s).reshape(-1)).reshape(start.shape[0], count, -1)  # (B, count, m)
+
+    def __call__(self, s: Tensor) -> Tensor:
+        j = float(s) / self.unit
+        k = round(j)
+        if abs(j - k) < 1e-6 and 0 <= k < self.table.shape[1]:
+            return self.table[:, k]
+        return super().__call__(s)
+
+
 class _PosteriorMeanDrift(nn.Module):
     r"""The posterior-mean drift :math:`C(x) w + A \nabla m(x)` in the model's units with given pseudo-weights
     ``w (P,)`` (the model's own predictions detach them; here they carry the graph to the parameters).
@@ -218,22 +239,45 @@ class _PosteriorMeanDrift(nn.Module):
             diff = self.Z - flat.unsqueeze(-2)  # (B, M, n): z_j - x
             c1, _ = radial_coefficients(self.kind, (diff.square() * self.inv_lam).sum(-1), self.scale)  # (B, M)
             grad = ((c1 * self.weights).unsqueeze(-1) * diff).sum(-2) * self.inv_lam  # (B, n)
-            out = (grad @ self.A.T).view(x.shape)
-        else:
-            flat = x.reshape(-1, model.n)
-            out = (model._pseudo_cross(flat, "derivative") @ self.weights).view(x.shape)
+            if model.hamiltonian_mean is not None:  # A (grad(H - m) + grad m), A formed once
+                grad = grad + model.hamiltonian_mean.gradient(flat)
+            return (grad @ self.A.T).view(x.shape)
+        flat = x.reshape(-1, model.n)
+        out = (model._pseudo_cross(flat, "derivative") @ self.weights).view(x.shape)
         return out if model.hamiltonian_mean is None else out + model.mean_drift(x)
+
+
+class _FastVectorField(nn.Module):
+    """:math:`f(t, x) = \mathrm{drift}(x) + G u(t)` for a constant G formed once per simulation (the
+    :class:`~phs_torch.dynamics.PHSVectorField` of a constant structure, without forming G at every stage)."""
+
+    def __init__(self, drift: nn.Module, G: Tensor | None, signal: _ShiftedSignal | None) -> None:
+        super().__init__()
+        self.drift, self.G, self.signal = drift, G, signal
+
+    def forward(self, t: Tensor, x: Tensor) -> Tensor:
+        dx = self.drift(x)
+        return dx if self.signal is None else dx + self.signal(t) @ self.G.T
 
 
 def simulate_windows(model: PHSModel, windows: ShootingWindows, index: Tensor, weights: Tensor, *,
                      substeps: int = 2) -> Tensor:
     """Simulations ``(L, B, n)`` of the windows ``index (B,)`` from their start states, in ONE fixed-step RK4
     torchdiffeq call (``substeps`` steps per sample interval) of the model's posterior-mean field with
-    pseudo-weights ``weights`` (differentiable in them and in the model's parameters)."""
+    pseudo-weights ``weights`` (differentiable in them and in the model's parameters). A variational model with a
+    constant structure and a radial kernel runs the fast field (J - R and G formed once, the input tabulated at
+    the solver's stage times); other models the library's :class:`~phs_torch.dynamics.PHSVectorField`."""
     start = windows.start_time[index]
-    signal = None if windows.signal is None else _ShiftedSignal(windows.signal, start)
-    field = PHSVectorField(_PosteriorMeanDrift(model, weights), model.structure, signal)
     step = float(windows.grid[1] - windows.grid[0]) / substeps
+    drift = _PosteriorMeanDrift(model, weights)
+    G = model.structure.G
+    if drift.fast and (G is None or G.is_constant):
+        signal = None if windows.signal is None else _TabulatedSignal(windows.signal, start, step,
+                                                                     float(windows.grid[-1]))
+        field = _FastVectorField(drift, None if G is None else G.matrix(), signal)
+    else:
+        signal = None if windows.signal is None else _ShiftedSignal(windows.signal, start)
+        field = PHSVectorField(drift, model.structure, signal)
     return rollout(field, windows.start_state[index], windows.grid, method="rk4", options={"step_size": step},
                    n=model.n)
 
