@@ -41,7 +41,7 @@ from phs_torch.dynamics import RecordedInput
 from phs_torch.models import KineticEnergy, linear_start
 from phs_torch.noise import RegressionNoise
 from phs_torch.systems.silverbox import load_silverbox
-from phs_torch.training.refine import ShootingWindows, refine_simulation, shooting_windows, simulate_windows
+from phs_torch.training.refine import ShootingWindows, refine_simulation, shooting_windows, simulate_windows, window_rmse
 
 TRANSIENT = 400  # samples left out of every free-run score (the initial state decays in ~300)
 
@@ -80,34 +80,6 @@ def rms_mv(r: np.ndarray | Tensor) -> float:
     return float(np.sqrt(np.mean(np.asarray(r) ** 2)) * 1e3)
 
 
-# ---------------------------------------------------------------------------------------------- 3a
-def window_errors(model: VariationalPHSModel, windows: ShootingWindows, iterations: int = 2) -> tuple[float, float]:
-    """RMS output error (model units) of all windows over all their L samples, from the smoothed start states
-    and from least-squares start states (per window, Gauss-Newton with a finite-difference sensitivity)."""
-    model.eval()
-    index = torch.arange(windows.num_windows)
-    weights = model._pseudo_weights()
-    measured = windows.outputs[:, :, 0]  # (W, L)
-
-    def outputs(starts: Tensor) -> Tensor:
-        moved = copy.copy(windows)
-        moved.start_state = starts
-        with torch.no_grad():
-            return simulate_windows(model, moved, index, weights, substeps=case.SUBSTEPS)[:, :, 0].T  # (W, L)
-
-    starts = windows.start_state.clone()
-    smoothed = float((outputs(starts) - measured).square().mean().sqrt())
-    h = 1e-4
-    for _ in range(iterations):
-        base = outputs(starts)
-        sensitivity = torch.stack([(outputs(starts + h * e) - base) / h for e in torch.eye(2, dtype=starts.dtype)], -1)
-        residual = (measured - base).unsqueeze(-1)  # (W, L, 1)
-        JtJ = sensitivity.transpose(1, 2) @ sensitivity
-        starts = starts + torch.linalg.solve(JtJ, sensitivity.transpose(1, 2) @ residual).squeeze(-1)
-    fitted = float((outputs(starts) - measured).square().mean().sqrt())
-    return smoothed, fitted
-
-
 # ---------------------------------------------------------------------------------------------- 3b
 def lagged(columns: list[np.ndarray], lags: int) -> np.ndarray:
     """``(T, len(columns) lags)``: each column delayed by 0 .. lags - 1 samples (zeros before the start)."""
@@ -141,18 +113,19 @@ def correction_rmse(train: tuple[np.ndarray, np.ndarray, np.ndarray], val: tuple
 # ---------------------------------------------------------------------------------------------- main
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--rows", type=int, default=20000, help="training rows (the first ones)")
+    parser.add_argument("--rows", type=int, default=10000, help="training rows (the first ones)")
     parser.add_argument("--lengths", type=int, nargs="+", default=[4, 16, 64, 256], help="refinement window lengths")
     parser.add_argument("--samples", type=int, default=4096, help="window samples per Adam step (L x windows)")
-    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--steps", type=int, default=40)
     parser.add_argument("--lr", type=float, default=1e-2)
     parser.add_argument("--lags", type=int, default=64, help="FIR lags of the residual corrections (3b)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    warnings.filterwarnings("ignore", category=UserWarning)
+    warnings.filterwarnings("ignore")
     sb = load_silverbox()
     data = case.train_data(sb, args.rows)
     units = data.units
+    scale_mv = units.position_scale * 1e3
     val = sb.validation
     t_val, u_val, y_val = (torch.as_tensor(a[val]) for a in (sb.t, sb.u, sb.y))
     t_tr, u_tr, y_tr = (torch.as_tensor(a[: args.rows]) for a in (sb.t, sb.u, sb.y))
@@ -160,47 +133,32 @@ def main() -> None:
     def score(model) -> float:
         return rms_mv((y_val - free_run(model, units, t_val, u_val))[TRANSIENT:])
 
-    rows: list[tuple[str, str, str, str]] = []  # (variant, validation mV, windows before -> after mV, seconds)
-    scale_mv = units.position_scale * 1e3
-    models = {}
-    for ar in (True, False):
-        name = "AR(2) equation error" if ar else "white equation error"
-        model, noise, seconds = fit(data, ar)
-        models[ar] = model
-        rows.append((f"{name}: equation error only", f"{score(model):.3f}", "-", f"{seconds:.0f}"))
-        print(rows[-1], flush=True)
-        for L in (args.lengths if ar else [args.lengths[len(args.lengths) // 2]]):
-            refined, refined_noise = copy.deepcopy(model), copy.deepcopy(noise)
-            result = refine_simulation(refined, data, window_length=L, windows_per_batch=max(1, args.samples // L),
-                                       steps=args.steps, lr=args.lr, regression_noise=refined_noise,
-                                       substeps=case.SUBSTEPS)
-            rows.append((f"{name}: + refinement, L = {L}", f"{score(refined):.3f}",
-                         f"{result.rmse_before * scale_mv:.3f} -> {result.rmse_after * scale_mv:.3f}",
-                         f"{result.seconds:.0f}"))
-            print(rows[-1], flush=True)
-    print("\n| model | validation RMSE [mV] | windows' RMSE before -> after [mV] | seconds |\n|---|---|---|---|")
-    for row in rows:
-        print("| " + " | ".join(row) + " |")
+    model, noise, seconds = fit(data, ar=True)
+    equation_only = score(model)
+    print(f"AR(2) equation error, equation error only: validation {equation_only:.3f} mV (fit {seconds:.0f} s)", flush=True)
 
-    model = models[True]
+    # 3a: does the error grow with the window, once the start states' error is removed?
     print("\n| window length L [samples] | windows | from smoothed states [mV] | from least-squares starts [mV] |\n"
-          "|---|---|---|---|")
+          "|---|---|---|---|", flush=True)
     for L in (16, 64, 256, 1024):
         windows = shooting_windows(data, L, stride=max(L, 128))
-        smoothed, fitted = window_errors(model, windows)
+        smoothed = window_rmse(model, windows, substeps=case.SUBSTEPS)
+        fitted = window_rmse(model, windows, substeps=case.SUBSTEPS, start_states="fitted")
         print(f"| {L} | {windows.num_windows} | {smoothed * scale_mv:.3f} | {fitted * scale_mv:.3f} |", flush=True)
 
+    # 3b: is the free-run residual predictable from the input?
     sim_tr, sim_val = free_run(model, units, t_tr, u_tr), free_run(model, units, t_val, u_val)
     u0, us = float(u_tr.mean()), float(u_tr.std())
     y0, ys = float(y_tr.mean()), float(y_tr.std())
     train = ((u_tr.numpy() - u0) / us, (sim_tr.numpy() - y0) / ys, (y_tr - sim_tr).numpy())
     valid = ((u_val.numpy() - u0) / us, (sim_val.numpy() - y0) / ys, (y_val - sim_val).numpy())
-    print(f"\ntraining rows' free-run RMSE {rms_mv(train[2][TRANSIENT:]):.3f} mV, validation {rms_mv(valid[2][TRANSIENT:]):.3f} mV")
+    print(f"\nfree-run RMSE: training rows {rms_mv(train[2][TRANSIENT:]):.3f} mV, validation {rms_mv(valid[2][TRANSIENT:]):.3f} mV")
     print("| correction of the free-run residual (fitted on the training rows) | validation RMSE [mV] |\n|---|---|")
     print(f"| none | {rms_mv(valid[2][TRANSIENT:]):.3f} |")
     for kind, label in (("u", f"FIR of u, {args.lags} lags"), ("u,y,nl", f"FIR of u, y, y^2, y^3, u y, {args.lags} lags each")):
         print(f"| {label} | {correction_rmse(train, valid, kind, args.lags):.3f} |", flush=True)
 
+    # 3c: where the residual lives: frequency bands, amplitude quartiles
     residual = valid[2][TRANSIENT:]
     spectrum = np.abs(np.fft.rfft(residual * np.hanning(residual.size))) ** 2
     f = np.fft.rfftfreq(residual.size, 1 / sb.fs)
@@ -211,10 +169,34 @@ def main() -> None:
     measured = y_val.numpy()[TRANSIENT:]
     amplitude = np.abs(measured - np.median(measured))
     edges = np.quantile(amplitude, [0, 0.25, 0.5, 0.75, 1.0])
-    print("\n| measured |y - median| quartile [mV] | residual RMSE [mV] |\n|---|---|")
+    print("\n| measured abs(y - median) quartile [mV] | residual RMSE [mV] |\n|---|---|")
     for lo, hi in zip(edges[:-1], edges[1:]):
         inside = (amplitude >= lo) & (amplitude <= hi)
-        print(f"| {lo * 1e3:.0f}-{hi * 1e3:.0f} | {rms_mv(residual[inside]):.3f} |")
+        print(f"| {lo * 1e3:.0f}-{hi * 1e3:.0f} | {rms_mv(residual[inside]):.3f} |", flush=True)
+
+    # 1, 2: the effects separated
+    rows = [("AR(2) equation error: equation error only", f"{equation_only:.3f}", "-", f"{seconds:.0f}")]
+    middle = args.lengths[len(args.lengths) // 2]
+    runs = [(True, L, "smoothed") for L in args.lengths] + [(True, middle, "fitted"), (False, None, None),
+                                                            (False, middle, "smoothed")]
+    print("", flush=True)
+    for ar, L, starts in runs:
+        name = "AR(2) equation error" if ar else "white equation error"
+        if L is None:
+            model, noise, seconds = fit(data, ar=False)
+            rows.append((f"{name}: equation error only", f"{score(model):.3f}", "-", f"{seconds:.0f}"))
+            print(rows[-1], flush=True)
+            continue
+        refined, refined_noise = copy.deepcopy(model), copy.deepcopy(noise)
+        result = refine_simulation(refined, data, window_length=L, windows_per_batch=max(1, args.samples // L),
+                                   steps=args.steps, lr=args.lr, regression_noise=refined_noise,
+                                   substeps=case.SUBSTEPS, start_states=starts)
+        rows.append((f"{name}: + refinement, L = {L}, {starts} starts", f"{score(refined):.3f}",
+                     f"{result.rmse_before * scale_mv:.3f} -> {result.rmse_after * scale_mv:.3f}", f"{result.seconds:.0f}"))
+        print(rows[-1], flush=True)
+    print("\n| model | validation RMSE [mV] | windows' RMSE before -> after [mV] | seconds |\n|---|---|---|---|")
+    for row in rows:
+        print("| " + " | ".join(row) + " |")
 
 
 if __name__ == "__main__":

@@ -30,10 +30,12 @@ from phs_torch.training.refine import (
     _PosteriorMeanDrift,
     _equation_statistics,
     expected_log_likelihood,
+    fitted_start_states,
     refine_simulation,
     shooting_windows,
     simulate_windows,
     simulation_loss,
+    window_rmse,
 )
 
 D64 = torch.float64
@@ -124,6 +126,24 @@ def test_fast_vector_field_equals_the_librarys_field_on_and_off_the_stage_grid(d
         for s in (0.0, step / 3, 2 * step / 3, 7 * step, 0.37 * step, float(windows.grid[-1])):
             s = torch.tensor(s, dtype=D64)
             torch.testing.assert_close(fast(s, x) - drift, library(s, x) - model._model_drift(x), rtol=1e-12, atol=1e-12)
+
+
+def test_fitted_start_states_recover_the_true_starts_of_the_models_own_windows(duffing, fitted):
+    """Windows whose outputs are the model's own simulations from known starts, given perturbed start states:
+    the least-squares starts are the known ones (the windows' error vanishes), the perturbed ones are not."""
+    model = copy.deepcopy(fitted).eval()
+    windows = shooting_windows(duffing, 30, stride=40)
+    index = torch.arange(windows.num_windows)
+    weights = model._pseudo_weights()
+    with torch.no_grad():
+        truth = windows.start_state.clone()
+        own = copy.copy(windows)
+        own.outputs = simulate_windows(model, windows, index, weights)[:, :, :1].transpose(0, 1).contiguous()
+        own.start_state = truth + 0.05 * torch.randn(truth.shape, generator=torch.Generator().manual_seed(2), dtype=D64)
+    found = fitted_start_states(model, own, index, weights, iterations=3)
+    assert float((own.start_state - truth).abs().max()) > 0.05
+    torch.testing.assert_close(found, truth, rtol=0, atol=1e-6)
+    assert window_rmse(model, own, start_states="fitted") < 1e-6 < window_rmse(model, own)
 
 
 def test_explicit_elbo_at_the_optimum_is_the_collapsed_bound(duffing, fitted):

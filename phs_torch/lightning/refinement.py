@@ -36,8 +36,11 @@ class RefineSettings:
     equation_weight: float = 1.0
     substeps: int = 2
     seed: int = 0
+    schedule: str = "cosine"
+    start_states: str = "smoothed"
 
 
+_CHOICES = {"schedule": ("cosine", "constant"), "start_states": ("smoothed", "fitted")}
 _INTEGER = {"window_length": 2, "windows_per_batch": 1, "steps": 1, "equation_rows": 1, "substeps": 1, "seed": 0}
 
 
@@ -56,7 +59,10 @@ def refine_settings(spec: Mapping[str, Any] | None, recipe: str) -> RefineSettin
     if unknown:
         raise ConfigError(f"model.refine: unknown setting(s) {unknown}; known: {sorted(RefineSettings.__dataclass_fields__)}")
     for name, value in spec.items():
-        if name in _INTEGER:
+        if name in _CHOICES:
+            if value not in _CHOICES[name]:
+                raise ConfigError(f"model.refine.{name}: must be one of {list(_CHOICES[name])}; got {value!r}")
+        elif name in _INTEGER:
             if isinstance(value, bool) or not isinstance(value, int) or value < _INTEGER[name]:
                 raise ConfigError(f"model.refine.{name}: must be an int >= {_INTEGER[name]}; got {value!r}")
         elif isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0 or (name == "lr" and value == 0):

@@ -74,8 +74,8 @@ from ..validation import check_int, check_positive
 from .exact import exact_mll_loss
 from .whitened import whitened_statistics
 
-__all__ = ["RefineResult", "ShootingWindows", "refine_simulation", "shooting_windows", "simulate_windows",
-           "simulation_loss"]
+__all__ = ["RefineResult", "ShootingWindows", "fitted_start_states", "refine_simulation", "shooting_windows",
+           "simulate_windows", "simulation_loss", "window_rmse"]
 
 PHSModel = ExactPHSModel | VariationalPHSModel
 
@@ -261,8 +261,9 @@ class _FastVectorField(nn.Module):
 
 
 def simulate_windows(model: PHSModel, windows: ShootingWindows, index: Tensor, weights: Tensor, *,
-                     substeps: int = 2) -> Tensor:
-    """Simulations ``(L, B, n)`` of the windows ``index (B,)`` from their start states, in ONE fixed-step RK4
+                     substeps: int = 2, start_state: Tensor | None = None) -> Tensor:
+    """Simulations ``(L, B, n)`` of the windows ``index (B,)`` from their start states (or ``start_state (B, n)``,
+    e.g. :func:`fitted_start_states`), in ONE fixed-step RK4
     torchdiffeq call (``substeps`` steps per sample interval) of the model's posterior-mean field with
     pseudo-weights ``weights`` (differentiable in them and in the model's parameters). A variational model with a
     constant structure and a radial kernel runs the fast field (J - R and G formed once, the input tabulated at
@@ -278,8 +279,40 @@ def simulate_windows(model: PHSModel, windows: ShootingWindows, index: Tensor, w
     else:
         signal = None if windows.signal is None else _ShiftedSignal(windows.signal, start)
         field = PHSVectorField(drift, model.structure, signal)
-    return rollout(field, windows.start_state[index], windows.grid, method="rk4", options={"step_size": step},
-                   n=model.n)
+    x0 = windows.start_state[index] if start_state is None else start_state
+    return rollout(field, x0, windows.grid, method="rk4", options={"step_size": step}, n=model.n)
+
+
+def fitted_start_states(model: PHSModel, windows: ShootingWindows, index: Tensor, weights: Tensor, *,
+                        substeps: int = 2, iterations: int = 2, step: float = 1e-4) -> Tensor:
+    r"""Least-squares start states ``(B, n)`` of the windows ``index (B,)`` for the model's posterior-mean field:
+    :math:`\min_{x_0} \sum_{k=0}^{L-1} \| y_{b,k} - C \tilde x_{b,k}(x_0) \|^2` per window by ``iterations``
+    Gauss-Newton steps from the smoothed states, the sensitivities :math:`\partial \tilde x / \partial x_0` by
+    forward differences of ``step`` (n + 1 batched simulations a step, no graph).
+
+    Multiple shooting's start states as free variables (Bock & Plitt, 1984) instead of the time-GP's: a window's
+    error is then the model's error over the window, not the start state's. Used as the refinement's starts, the
+    gradient at them is the partial one in the model's parameters (variable projection, Golub & Pereyra, 1973).
+    """
+    iterations = check_int(iterations, "iterations", minimum=0)
+    step = check_positive(step, "step")
+    measured = windows.outputs[index].flatten(1)  # (B, L k)
+    x0 = windows.start_state[index].detach().clone()
+    n = x0.shape[-1]
+
+    def outputs(start: Tensor) -> Tensor:
+        sim = simulate_windows(model, windows, index, weights, substeps=substeps, start_state=start)
+        return sim[:, :, windows.output_index].transpose(0, 1).flatten(1)  # (B, L k)
+
+    eye = torch.eye(n, dtype=x0.dtype, device=x0.device)
+    with torch.no_grad():
+        for _ in range(iterations):
+            base = outputs(x0)
+            J = torch.stack([(outputs(x0 + step * e) - base) / step for e in eye], -1)  # (B, L k, n)
+            JtJ = J.transpose(1, 2) @ J
+            ridge = 1e-12 * JtJ.diagonal(dim1=1, dim2=2).sum(-1)[:, None, None] * eye
+            x0 = x0 + torch.linalg.solve(JtJ + ridge, J.transpose(1, 2) @ (measured - base).unsqueeze(-1)).squeeze(-1)
+    return x0
 
 
 def simulation_loss(simulated: Tensor, windows: ShootingWindows, index: Tensor) -> Tensor:
@@ -339,13 +372,16 @@ class RefineResult:
     seconds: float = 0.0
 
 
-def window_rmse(model: PHSModel, windows: ShootingWindows, *, substeps: int = 2, batch: int = 512) -> float:
-    """The root-mean-square output error of the posterior-mean simulations of all windows."""
+def window_rmse(model: PHSModel, windows: ShootingWindows, *, substeps: int = 2, batch: int = 512,
+                start_states: str = "smoothed") -> float:
+    """The root-mean-square output error of the posterior-mean simulations of all windows (their samples after
+    the first) from the smoothed or the fitted (:func:`fitted_start_states`) start states."""
     with torch.no_grad():
         weights = model._pseudo_weights() if not model.training else None
         total, count = 0.0, 0
         for index in torch.split(torch.arange(windows.num_windows, device=windows.start_state.device), batch):
-            sim = simulate_windows(model, windows, index, weights, substeps=substeps)
+            x0 = fitted_start_states(model, windows, index, weights, substeps=substeps) if start_states == "fitted" else None
+            sim = simulate_windows(model, windows, index, weights, substeps=substeps, start_state=x0)
             total += float(simulation_loss(sim, windows, index))
             count += index.numel() * (windows.length - 1) * len(windows.output_index)
     return math.sqrt(total / count)
@@ -354,7 +390,8 @@ def window_rmse(model: PHSModel, windows: ShootingWindows, *, substeps: int = 2,
 def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindows | None = None,
                       window_length: int = 64, windows_per_batch: int = 64, steps: int = 200, lr: float = 3e-3,
                       regression_noise: RegressionNoise | None = None, equation_rows: int = 4096,
-                      equation_weight: float = 1.0, substeps: int = 2, seed: int = 0) -> RefineResult:
+                      equation_weight: float = 1.0, substeps: int = 2, seed: int = 0,
+                      schedule: str = "cosine", start_states: str = "smoothed") -> RefineResult:
     r"""Refine a fitted model by the simulation error of short windows of its record (module doc): Adam on the
     posterior (variational: q(v)'s mean and covariance; exact: its data's posterior), the kernel
     hyperparameters, the learnable J/R/G entries and the noise (the likelihood's, or ``regression_noise``'s
@@ -369,6 +406,10 @@ def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindow
             ``data``.
         windows_per_batch: windows per step (B), drawn without replacement from all W.
         steps, lr: Adam steps and learning rate.
+        start_states: ``"smoothed"`` (the time-GP's smoothed states) or ``"fitted"`` (each step, the minibatch's
+            least-squares start states for the current field, :func:`fitted_start_states`; multiple shooting).
+        schedule: ``"cosine"`` (the rate annealed to 0 over the steps, so that the result is not left where
+            the last minibatches' noisy steps put it) or ``"constant"``.
         regression_noise: the :class:`~phs_torch.noise.RegressionNoise` a variational model was fitted with
             (``fit_collapsed(regression_noise=)``); refined with the rest.
         equation_rows: consecutive equation-error rows per step (variational model; all when larger than N).
@@ -391,6 +432,10 @@ def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindow
     windows_per_batch = check_int(windows_per_batch, "windows_per_batch")
     steps = check_int(steps, "steps", minimum=0)
     lr = check_positive(lr, "lr")
+    if start_states not in ("smoothed", "fitted"):
+        raise ValueError(f"`start_states` must be 'smoothed' or 'fitted'; got {start_states!r}")
+    if schedule not in ("cosine", "constant"):
+        raise ValueError(f"`schedule` must be 'cosine' or 'constant'; got {schedule!r}")
     equation_rows = check_int(equation_rows, "equation_rows")
     equation_weight = check_positive(equation_weight, "equation_weight", allow_zero=True)
     substeps = check_int(substeps, "substeps")
@@ -400,7 +445,7 @@ def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindow
         raise ValueError(f"the windows have states of {windows.start_state.shape[1]} components; the model has n = {model.n}")
     start = time.perf_counter()
     model.eval()
-    result = RefineResult(rmse_before=window_rmse(model, windows, substeps=substeps))
+    result = RefineResult(rmse_before=window_rmse(model, windows, substeps=substeps, start_states=start_states))
     W, B = windows.num_windows, min(windows_per_batch, windows.num_windows)
     generator = torch.Generator().manual_seed(seed)
     outputs_per_window = (windows.length - 1) * len(windows.output_index)
@@ -425,6 +470,7 @@ def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindow
     if regression_noise is not None:
         params += [p for p in regression_noise.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params + [log_output_variance], lr=lr)
+    annealing = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(steps, 1)) if schedule == "cosine" else None
     equation_outputs = N * model.n
     total_outputs = equation_outputs + W * outputs_per_window
     model.train()
@@ -445,7 +491,11 @@ def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindow
             evidence = -exact_mll_loss(model) * equation_outputs
             L = psd_safe_cholesky(model.training_covariance())
             weights = torch.cholesky_solve(model.train_targets.unsqueeze(-1), L).squeeze(-1)
-        sse = simulation_loss(simulate_windows(model, windows, index, weights, substeps=substeps), windows, index)
+        x0 = None
+        if start_states == "fitted":
+            x0 = fitted_start_states(model, windows, index, weights.detach(), substeps=substeps)
+        sse = simulation_loss(simulate_windows(model, windows, index, weights, substeps=substeps, start_state=x0),
+                              windows, index)
         count = B * outputs_per_window
         simulation = -0.5 * (sse / log_output_variance.exp() + count * (log_output_variance + math.log(2 * math.pi)))
         loss = -(equation_weight * evidence + simulation * (W / B)) / total_outputs
@@ -453,13 +503,15 @@ def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindow
             raise FloatingPointError("refine_simulation: the objective became non-finite; lower `lr`")
         loss.backward()
         opt.step()
+        if annealing is not None:
+            annealing.step()
         result.losses.append(float(loss.detach()))
     if explicit is not None:
         with torch.no_grad():
             F = explicit.factor()
             model.set_variational_distribution(explicit.mean, F @ F.T)
     model.eval()
-    result.rmse_after = window_rmse(model, windows, substeps=substeps)
+    result.rmse_after = window_rmse(model, windows, substeps=substeps, start_states=start_states)
     result.output_noise_std = float(log_output_variance.detach().exp().sqrt())
     result.seconds = time.perf_counter() - start
     return result
