@@ -14,6 +14,9 @@
 # + AR(2) equation error on the acceleration row. Training: L-BFGS on the whitened collapsed bound of all
 # training rows (one epoch = one L-BFGS run). The same recipe as experiments/silverbox.py. The run
 # goes to outputs/silverbox/version_<k>/ (a new version per run: no run overwrites another's checkpoint).
+# Simulation-error refinement after the fit (off here; docs/silverbox.md measures what it does), stored in the
+# checkpoint that phs-torch simulate reads:
+#   --model.refine "{window_length: 64, windows_per_batch: 64, steps: 40, lr: 0.01}"
 seed_everything: 0
 trainer:
   precision: 64-true

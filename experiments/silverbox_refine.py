@@ -62,16 +62,17 @@ def fit(data: PHSData, ar: bool) -> tuple[VariationalPHSModel, RegressionNoise, 
     return model, noise, time.perf_counter() - start
 
 
-def free_run(model: VariationalPHSModel, units, t: Tensor, u: Tensor) -> Tensor:
+def free_run(model: VariationalPHSModel, units, t: Tensor, u: Tensor, weight_scale: float = 1.0) -> Tensor:
     """The posterior-mean model's output ``(T,)`` (V) simulated from rest with the recorded input ``u (T,)``: one
-    window of the whole record (the refinement's fast posterior-mean field, RK4 with ``SUBSTEPS`` steps a sample)."""
+    window of the whole record (the refinement's fast posterior-mean field, RK4 with ``SUBSTEPS`` steps a sample);
+    ``weight_scale`` scales the GP part of the field (H - p^2/2)."""
     tau, w = units.time(t - t[0]), units.inputs(u[:, None])
     model.eval()
     x0 = case.equilibrium(model, w[0])
     record = ShootingWindows(tau[:1] * 0, x0[None], torch.zeros(1, tau.shape[0], 1, dtype=tau.dtype), [0], tau,
                              RecordedInput(tau, w))
     with torch.no_grad():
-        traj = simulate_windows(model, record, torch.zeros(1, dtype=torch.long), model._pseudo_weights(),
+        traj = simulate_windows(model, record, torch.zeros(1, dtype=torch.long), model._pseudo_weights() * weight_scale,
                                 substeps=case.SUBSTEPS)[:, 0]
     return units.positions(traj)[:, 0]
 
@@ -91,14 +92,21 @@ def lagged(columns: list[np.ndarray], lags: int) -> np.ndarray:
     return out
 
 
-def features(kind: str, u: np.ndarray, y: np.ndarray, lags: int) -> np.ndarray:
-    """The regressors of a correction: ``u`` (FIR of the input) or ``u,y,nl`` (FIR of u, the simulated y and
-    y^2, y^3, u y; all centred and scaled by the training record's)."""
-    return lagged([u] if kind == "u" else [u, y, y**2, y**3, u * y], lags)
+TERMS = {"u": lambda u, y, v: u, "y": lambda u, y, v: y, "y^2": lambda u, y, v: y**2, "y^3": lambda u, y, v: y**3,
+         "u y": lambda u, y, v: u * y, "y'^3": lambda u, y, v: v**3, "y^2 y'": lambda u, y, v: y**2 * v}
+CORRECTIONS = [("u",), ("u", "y"), ("u", "y", "y^2"), ("u", "y", "y^3"), ("u", "y", "u y"), ("u", "y", "y'^3"),
+               ("u", "y", "y^2 y'"), ("u", "y", "y^2", "y^3", "u y"), tuple(TERMS)]
+
+
+def features(terms: tuple[str, ...], u: np.ndarray, y: np.ndarray, lags: int) -> np.ndarray:
+    """The regressors of a correction: causal FIR filters of ``lags`` lags of each of ``terms`` (of the input u,
+    the simulated output y and its velocity y' by central differences, in units of the training record's std)."""
+    v = np.gradient(y)
+    return lagged([TERMS[name](u, y, v) for name in terms], lags)
 
 
 def correction_rmse(train: tuple[np.ndarray, np.ndarray, np.ndarray], val: tuple[np.ndarray, np.ndarray, np.ndarray],
-                    kind: str, lags: int, ridge: float = 1e-6) -> float:
+                    kind: tuple[str, ...], lags: int, ridge: float = 1e-6) -> float:
     """The validation residual's RMS (mV) after the correction fitted to the training residual; each tuple is
     (input, simulated y, residual) standardised by the training record's input and output."""
     A = features(kind, train[0], train[1], lags)[TRANSIENT:]
@@ -110,6 +118,31 @@ def correction_rmse(train: tuple[np.ndarray, np.ndarray, np.ndarray], val: tuple
     return rms_mv((val[2] - Av @ coef)[TRANSIENT:])
 
 
+def tangent_correction_rmse(model: VariationalPHSModel, units, records: list[tuple[Tensor, Tensor, Tensor]],
+                            base: list[Tensor], h: float = 1e-4) -> float:
+    """The validation residual's RMS (mV) after one Gauss-Newton step of the free-run simulation error over the
+    training rows in the model's own (d, g, scale of H - p^2/2) directions and an output offset: the
+    sensitivities by forward differences of the two records' free runs (``records``: (t, u, y) of the training
+    rows and of the validation realisation; ``base``: their unperturbed free runs), fitted on the training rows."""
+    columns: list[list[np.ndarray]] = [[], []]
+    params = [p for p in model.structure.parameters() if p.requires_grad]
+    for param in params:
+        for i in range(param.numel()):
+            with torch.no_grad():
+                param.view(-1)[i] += h
+            for k, (t, u, _) in enumerate(records):
+                columns[k].append(((free_run(model, units, t, u) - base[k]) / h).numpy())
+            with torch.no_grad():
+                param.view(-1)[i] -= h
+    for k, (t, u, _) in enumerate(records):
+        columns[k].append(((free_run(model, units, t, u, 1.0 + h) - base[k]) / h).numpy())
+        columns[k].append(np.ones(t.shape[0]))
+    A, Av = np.stack(columns[0], -1), np.stack(columns[1], -1)
+    b = (records[0][2] - base[0]).numpy()
+    coef = np.linalg.lstsq(A[TRANSIENT:], b[TRANSIENT:], rcond=None)[0]
+    return rms_mv(((records[1][2] - base[1]).numpy() - Av @ coef)[TRANSIENT:])
+
+
 # ---------------------------------------------------------------------------------------------- main
 def main() -> None:
     parser = argparse.ArgumentParser()
@@ -119,6 +152,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=40)
     parser.add_argument("--lr", type=float, default=1e-2)
     parser.add_argument("--lags", type=int, default=64, help="FIR lags of the residual corrections (3b)")
+    parser.add_argument("--diagnostics_only", action="store_true", help="3b and 3c only (no windows, no refinement)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     warnings.filterwarnings("ignore")
@@ -140,7 +174,7 @@ def main() -> None:
     # 3a: does the error grow with the window, once the start states' error is removed?
     print("\n| window length L [samples] | windows | from smoothed states [mV] | from least-squares starts [mV] |\n"
           "|---|---|---|---|", flush=True)
-    for L in (16, 64, 256, 1024):
+    for L in () if args.diagnostics_only else (16, 64, 256, 1024):
         windows = shooting_windows(data, L, stride=max(L, 128))
         smoothed = window_rmse(model, windows, substeps=case.SUBSTEPS)
         fitted = window_rmse(model, windows, substeps=case.SUBSTEPS, start_states="fitted")
@@ -155,8 +189,16 @@ def main() -> None:
     print(f"\nfree-run RMSE: training rows {rms_mv(train[2][TRANSIENT:]):.3f} mV, validation {rms_mv(valid[2][TRANSIENT:]):.3f} mV")
     print("| correction of the free-run residual (fitted on the training rows) | validation RMSE [mV] |\n|---|---|")
     print(f"| none | {rms_mv(valid[2][TRANSIENT:]):.3f} |")
-    for kind, label in (("u", f"FIR of u, {args.lags} lags"), ("u,y,nl", f"FIR of u, y, y^2, y^3, u y, {args.lags} lags each")):
-        print(f"| {label} | {correction_rmse(train, valid, kind, args.lags):.3f} |", flush=True)
+    for terms in CORRECTIONS:
+        print(f"| FIR of {', '.join(terms)} ({args.lags} lags each) | {correction_rmse(train, valid, terms, args.lags):.3f} |",
+              flush=True)
+    tangent = tangent_correction_rmse(model, units, [(t_tr, u_tr, y_tr), (t_val, u_val, y_val)], [sim_tr, sim_val])
+    print(f"| the model's own d, g, scale of H - p^2/2, offset (one Gauss-Newton step of the free-run error) | "
+          f"{tangent:.3f} |", flush=True)
+    print("\n| linear correction: lags | FIR of y | FIR of u, y |\n|---|---|---|")
+    for lags in (2, 8, 16, 32, 128):
+        print(f"| {lags} | {correction_rmse(train, valid, ('y',), lags):.3f} | "
+              f"{correction_rmse(train, valid, ('u', 'y'), lags):.3f} |", flush=True)
 
     # 3c: where the residual lives: frequency bands, amplitude quartiles
     residual = valid[2][TRANSIENT:]
@@ -174,6 +216,8 @@ def main() -> None:
         inside = (amplitude >= lo) & (amplitude <= hi)
         print(f"| {lo * 1e3:.0f}-{hi * 1e3:.0f} | {rms_mv(residual[inside]):.3f} |", flush=True)
 
+    if args.diagnostics_only:
+        return
     # 1, 2: the effects separated
     rows = [("AR(2) equation error: equation error only", f"{equation_only:.3f}", "-", f"{seconds:.0f}")]
     middle = args.lengths[len(args.lengths) // 2]
