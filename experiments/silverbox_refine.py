@@ -12,15 +12,17 @@ free-run RMSE (realisation 10 after its first 400 samples, simulated from rest) 
    a. windows of L samples of the training record simulated from the time-GP's smoothed states and from
       least-squares start states (each window's start fitted to its own measured output, Gauss-Newton on
       the 2 start components): with the start states' error removed, does the error grow with L?
-   b. is the free-run residual predictable from the input? Linear-in-parameters corrections (causal FIR
-      filters of K lags of u; of u, y, y^2, y^3 and u y) fitted by ridge least squares to the free-run
-      residual of the TRAINING rows and applied to the validation realisation's: what a missing
-      input-dependent term, a wrong nonlinearity or a state-dependent gain could explain;
-   c. the residual's power by frequency band and its RMSE by the measured |y - y*| quartile (held-out
+   b. is the free-run residual predictable? Linear-in-parameters corrections (causal FIR filters of K lags of
+      u, of the simulated y, and of nonlinear terms y^2, y^3, u y, y'^3, y^2 y') fitted by ridge least squares to
+      the free-run residual of the TRAINING rows and applied to the validation realisation's: what a missing
+      input-dependent term, a wrong nonlinearity or a state-dependent gain could explain; and one Gauss-Newton
+      step of the free-run error in the model's own directions (d, g, the scale of H - p^2/2);
+   c. the residual's power by frequency band and its RMSE by the measured |y - median| quartile (held-out
       amplitude ranges of the validation realisation).
 
-Run:  python experiments/silverbox_refine.py     (20,000 training rows, 1 thread, ~25 min)
-      python experiments/silverbox_refine.py --rows 4000 --steps 3 --lengths 16     (a smoke test)
+Run:  python experiments/silverbox_refine.py     (10,000 training rows, 1 thread, ~21 min of CPU)
+      python experiments/silverbox_refine.py --diagnostics_only     (3b and 3c only)
+      python experiments/silverbox_refine.py --rows 2500 --steps 2 --lengths 16     (a smoke test)
 """
 
 from __future__ import annotations
