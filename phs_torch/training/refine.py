@@ -74,8 +74,8 @@ from ..validation import check_int, check_positive
 from .exact import exact_mll_loss
 from .whitened import whitened_statistics
 
-__all__ = ["RefineResult", "ShootingWindows", "refine_simulation", "shooting_windows", "simulate_windows",
-           "simulation_loss"]
+__all__ = ["RefineResult", "ShootingWindows", "fitted_start_states", "refine_simulation", "shooting_windows",
+           "simulate_windows", "simulation_loss", "window_rmse"]
 
 PHSModel = ExactPHSModel | VariationalPHSModel
 
@@ -190,6 +190,27 @@ class _ShiftedSignal:
         return self.signal(self.start + s)
 
 
+class _TabulatedSignal(_ShiftedSignal):
+    """:class:`_ShiftedSignal` with the input tabulated at the stage times of torchdiffeq's fixed-step ``rk4``
+    (the 3/8 rule: stages at :math:`t_0 + j h / 3`) over a window of ``duration``: one spline evaluation of all
+    ``(B, 3 D / h + 1)`` stage times instead of one per stage; a time off that grid falls back to the spline.
+    (Written here because torchdiffeq evaluates an input callable per stage and has no tabulated inputs.)"""
+
+    def __init__(self, signal: RecordedInput, start: Tensor, step: float, duration: float) -> None:
+        super().__init__(signal, start)
+        self.unit = step / 3.0
+        count = int(round(duration / self.unit)) + 1
+        s = torch.arange(count, dtype=start.dtype, device=start.device) * self.unit
+        self.table = signal((start[:, None] + s).reshape(-1)).reshape(start.shape[0], count, -1)  # (B, count, m)
+
+    def __call__(self, s: Tensor) -> Tensor:
+        j = float(s) / self.unit
+        k = round(j)
+        if abs(j - k) < 1e-6 and 0 <= k < self.table.shape[1]:
+            return self.table[:, k]
+        return super().__call__(s)
+
+
 class _PosteriorMeanDrift(nn.Module):
     r"""The posterior-mean drift :math:`C(x) w + A \nabla m(x)` in the model's units with given pseudo-weights
     ``w (P,)`` (the model's own predictions detach them; here they carry the graph to the parameters).
@@ -218,24 +239,80 @@ class _PosteriorMeanDrift(nn.Module):
             diff = self.Z - flat.unsqueeze(-2)  # (B, M, n): z_j - x
             c1, _ = radial_coefficients(self.kind, (diff.square() * self.inv_lam).sum(-1), self.scale)  # (B, M)
             grad = ((c1 * self.weights).unsqueeze(-1) * diff).sum(-2) * self.inv_lam  # (B, n)
-            out = (grad @ self.A.T).view(x.shape)
-        else:
-            flat = x.reshape(-1, model.n)
-            out = (model._pseudo_cross(flat, "derivative") @ self.weights).view(x.shape)
+            if model.hamiltonian_mean is not None:  # A (grad(H - m) + grad m), A formed once
+                grad = grad + model.hamiltonian_mean.gradient(flat)
+            return (grad @ self.A.T).view(x.shape)
+        flat = x.reshape(-1, model.n)
+        out = (model._pseudo_cross(flat, "derivative") @ self.weights).view(x.shape)
         return out if model.hamiltonian_mean is None else out + model.mean_drift(x)
 
 
+class _FastVectorField(nn.Module):
+    """:math:`f(t, x) = \mathrm{drift}(x) + G u(t)` for a constant G formed once per simulation (the
+    :class:`~phs_torch.dynamics.PHSVectorField` of a constant structure, without forming G at every stage)."""
+
+    def __init__(self, drift: nn.Module, G: Tensor | None, signal: _ShiftedSignal | None) -> None:
+        super().__init__()
+        self.drift, self.G, self.signal = drift, G, signal
+
+    def forward(self, t: Tensor, x: Tensor) -> Tensor:
+        dx = self.drift(x)
+        return dx if self.signal is None else dx + self.signal(t) @ self.G.T
+
+
 def simulate_windows(model: PHSModel, windows: ShootingWindows, index: Tensor, weights: Tensor, *,
-                     substeps: int = 2) -> Tensor:
-    """Simulations ``(L, B, n)`` of the windows ``index (B,)`` from their start states, in ONE fixed-step RK4
+                     substeps: int = 2, start_state: Tensor | None = None) -> Tensor:
+    """Simulations ``(L, B, n)`` of the windows ``index (B,)`` from their start states (or ``start_state (B, n)``,
+    e.g. :func:`fitted_start_states`), in ONE fixed-step RK4
     torchdiffeq call (``substeps`` steps per sample interval) of the model's posterior-mean field with
-    pseudo-weights ``weights`` (differentiable in them and in the model's parameters)."""
+    pseudo-weights ``weights`` (differentiable in them and in the model's parameters). A variational model with a
+    constant structure and a radial kernel runs the fast field (J - R and G formed once, the input tabulated at
+    the solver's stage times); other models the library's :class:`~phs_torch.dynamics.PHSVectorField`."""
     start = windows.start_time[index]
-    signal = None if windows.signal is None else _ShiftedSignal(windows.signal, start)
-    field = PHSVectorField(_PosteriorMeanDrift(model, weights), model.structure, signal)
     step = float(windows.grid[1] - windows.grid[0]) / substeps
-    return rollout(field, windows.start_state[index], windows.grid, method="rk4", options={"step_size": step},
-                   n=model.n)
+    drift = _PosteriorMeanDrift(model, weights)
+    G = model.structure.G
+    if drift.fast and (G is None or G.is_constant):
+        signal = None if windows.signal is None else _TabulatedSignal(windows.signal, start, step,
+                                                                     float(windows.grid[-1]))
+        field = _FastVectorField(drift, None if G is None else G.matrix(), signal)
+    else:
+        signal = None if windows.signal is None else _ShiftedSignal(windows.signal, start)
+        field = PHSVectorField(drift, model.structure, signal)
+    x0 = windows.start_state[index] if start_state is None else start_state
+    return rollout(field, x0, windows.grid, method="rk4", options={"step_size": step}, n=model.n)
+
+
+def fitted_start_states(model: PHSModel, windows: ShootingWindows, index: Tensor, weights: Tensor, *,
+                        substeps: int = 2, iterations: int = 2, step: float = 1e-4) -> Tensor:
+    r"""Least-squares start states ``(B, n)`` of the windows ``index (B,)`` for the model's posterior-mean field:
+    :math:`\min_{x_0} \sum_{k=0}^{L-1} \| y_{b,k} - C \tilde x_{b,k}(x_0) \|^2` per window by ``iterations``
+    Gauss-Newton steps from the smoothed states, the sensitivities :math:`\partial \tilde x / \partial x_0` by
+    forward differences of ``step`` (n + 1 batched simulations a step, no graph).
+
+    Multiple shooting's start states as free variables (Bock & Plitt, 1984) instead of the time-GP's: a window's
+    error is then the model's error over the window, not the start state's. Used as the refinement's starts, the
+    gradient at them is the partial one in the model's parameters (variable projection, Golub & Pereyra, 1973).
+    """
+    iterations = check_int(iterations, "iterations", minimum=0)
+    step = check_positive(step, "step")
+    measured = windows.outputs[index].flatten(1)  # (B, L k)
+    x0 = windows.start_state[index].detach().clone()
+    n = x0.shape[-1]
+
+    def outputs(start: Tensor) -> Tensor:
+        sim = simulate_windows(model, windows, index, weights, substeps=substeps, start_state=start)
+        return sim[:, :, windows.output_index].transpose(0, 1).flatten(1)  # (B, L k)
+
+    eye = torch.eye(n, dtype=x0.dtype, device=x0.device)
+    with torch.no_grad():
+        for _ in range(iterations):
+            base = outputs(x0)
+            J = torch.stack([(outputs(x0 + step * e) - base) / step for e in eye], -1)  # (B, L k, n)
+            JtJ = J.transpose(1, 2) @ J
+            ridge = 1e-12 * JtJ.diagonal(dim1=1, dim2=2).sum(-1)[:, None, None] * eye
+            x0 = x0 + torch.linalg.solve(JtJ + ridge, J.transpose(1, 2) @ (measured - base).unsqueeze(-1)).squeeze(-1)
+    return x0
 
 
 def simulation_loss(simulated: Tensor, windows: ShootingWindows, index: Tensor) -> Tensor:
@@ -295,13 +372,16 @@ class RefineResult:
     seconds: float = 0.0
 
 
-def window_rmse(model: PHSModel, windows: ShootingWindows, *, substeps: int = 2, batch: int = 512) -> float:
-    """The root-mean-square output error of the posterior-mean simulations of all windows."""
+def window_rmse(model: PHSModel, windows: ShootingWindows, *, substeps: int = 2, batch: int = 512,
+                start_states: str = "smoothed") -> float:
+    """The root-mean-square output error of the posterior-mean simulations of all windows (their samples after
+    the first) from the smoothed or the fitted (:func:`fitted_start_states`) start states."""
     with torch.no_grad():
         weights = model._pseudo_weights() if not model.training else None
         total, count = 0.0, 0
         for index in torch.split(torch.arange(windows.num_windows, device=windows.start_state.device), batch):
-            sim = simulate_windows(model, windows, index, weights, substeps=substeps)
+            x0 = fitted_start_states(model, windows, index, weights, substeps=substeps) if start_states == "fitted" else None
+            sim = simulate_windows(model, windows, index, weights, substeps=substeps, start_state=x0)
             total += float(simulation_loss(sim, windows, index))
             count += index.numel() * (windows.length - 1) * len(windows.output_index)
     return math.sqrt(total / count)
@@ -310,7 +390,8 @@ def window_rmse(model: PHSModel, windows: ShootingWindows, *, substeps: int = 2,
 def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindows | None = None,
                       window_length: int = 64, windows_per_batch: int = 64, steps: int = 200, lr: float = 3e-3,
                       regression_noise: RegressionNoise | None = None, equation_rows: int = 4096,
-                      equation_weight: float = 1.0, substeps: int = 2, seed: int = 0) -> RefineResult:
+                      equation_weight: float = 1.0, substeps: int = 2, seed: int = 0,
+                      schedule: str = "cosine", start_states: str = "smoothed") -> RefineResult:
     r"""Refine a fitted model by the simulation error of short windows of its record (module doc): Adam on the
     posterior (variational: q(v)'s mean and covariance; exact: its data's posterior), the kernel
     hyperparameters, the learnable J/R/G entries and the noise (the likelihood's, or ``regression_noise``'s
@@ -325,6 +406,10 @@ def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindow
             ``data``.
         windows_per_batch: windows per step (B), drawn without replacement from all W.
         steps, lr: Adam steps and learning rate.
+        start_states: ``"smoothed"`` (the time-GP's smoothed states) or ``"fitted"`` (each step, the minibatch's
+            least-squares start states for the current field, :func:`fitted_start_states`; multiple shooting).
+        schedule: ``"cosine"`` (the rate annealed to 0 over the steps, so that the result is not left where
+            the last minibatches' noisy steps put it) or ``"constant"``.
         regression_noise: the :class:`~phs_torch.noise.RegressionNoise` a variational model was fitted with
             (``fit_collapsed(regression_noise=)``); refined with the rest.
         equation_rows: consecutive equation-error rows per step (variational model; all when larger than N).
@@ -347,6 +432,10 @@ def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindow
     windows_per_batch = check_int(windows_per_batch, "windows_per_batch")
     steps = check_int(steps, "steps", minimum=0)
     lr = check_positive(lr, "lr")
+    if start_states not in ("smoothed", "fitted"):
+        raise ValueError(f"`start_states` must be 'smoothed' or 'fitted'; got {start_states!r}")
+    if schedule not in ("cosine", "constant"):
+        raise ValueError(f"`schedule` must be 'cosine' or 'constant'; got {schedule!r}")
     equation_rows = check_int(equation_rows, "equation_rows")
     equation_weight = check_positive(equation_weight, "equation_weight", allow_zero=True)
     substeps = check_int(substeps, "substeps")
@@ -356,7 +445,7 @@ def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindow
         raise ValueError(f"the windows have states of {windows.start_state.shape[1]} components; the model has n = {model.n}")
     start = time.perf_counter()
     model.eval()
-    result = RefineResult(rmse_before=window_rmse(model, windows, substeps=substeps))
+    result = RefineResult(rmse_before=window_rmse(model, windows, substeps=substeps, start_states=start_states))
     W, B = windows.num_windows, min(windows_per_batch, windows.num_windows)
     generator = torch.Generator().manual_seed(seed)
     outputs_per_window = (windows.length - 1) * len(windows.output_index)
@@ -381,6 +470,7 @@ def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindow
     if regression_noise is not None:
         params += [p for p in regression_noise.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params + [log_output_variance], lr=lr)
+    annealing = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(steps, 1)) if schedule == "cosine" else None
     equation_outputs = N * model.n
     total_outputs = equation_outputs + W * outputs_per_window
     model.train()
@@ -401,7 +491,11 @@ def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindow
             evidence = -exact_mll_loss(model) * equation_outputs
             L = psd_safe_cholesky(model.training_covariance())
             weights = torch.cholesky_solve(model.train_targets.unsqueeze(-1), L).squeeze(-1)
-        sse = simulation_loss(simulate_windows(model, windows, index, weights, substeps=substeps), windows, index)
+        x0 = None
+        if start_states == "fitted":
+            x0 = fitted_start_states(model, windows, index, weights.detach(), substeps=substeps)
+        sse = simulation_loss(simulate_windows(model, windows, index, weights, substeps=substeps, start_state=x0),
+                              windows, index)
         count = B * outputs_per_window
         simulation = -0.5 * (sse / log_output_variance.exp() + count * (log_output_variance + math.log(2 * math.pi)))
         loss = -(equation_weight * evidence + simulation * (W / B)) / total_outputs
@@ -409,13 +503,15 @@ def refine_simulation(model: PHSModel, data: PHSData, *, windows: ShootingWindow
             raise FloatingPointError("refine_simulation: the objective became non-finite; lower `lr`")
         loss.backward()
         opt.step()
+        if annealing is not None:
+            annealing.step()
         result.losses.append(float(loss.detach()))
     if explicit is not None:
         with torch.no_grad():
             F = explicit.factor()
             model.set_variational_distribution(explicit.mean, F @ F.T)
     model.eval()
-    result.rmse_after = window_rmse(model, windows, substeps=substeps)
+    result.rmse_after = window_rmse(model, windows, substeps=substeps, start_states=start_states)
     result.output_noise_std = float(log_output_variance.detach().exp().sqrt())
     result.seconds = time.perf_counter() - start
     return result
