@@ -17,6 +17,7 @@ collapsed bound (:func:`~phs_torch.training.fit_collapsed`) with the banded erro
 
 from __future__ import annotations
 
+import copy
 import time
 import warnings
 from collections.abc import Callable
@@ -168,6 +169,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         prefit = start_entries(problem, structure, degree=degree, warn_rel_std=warn_rel_std, start=start)
         messages = list(prefit.warnings)
         prefit_values = entry_values(structure)
+        prefit_state = copy.deepcopy(structure.state_dict())
         done(f"start of the learnable entries: {'polynomial-H pre-fit' if start == 'prefit' else 'as given'}")
         X = problem.X
         prior = None
@@ -184,7 +186,8 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
                                                       hamiltonian_mean=hamiltonian_mean)
             U_rows = problem.U if problem.U is not None else problem.X.new_zeros(problem.num_points, 0)
             rows = TensorDataset(problem.X, problem.DX, U_rows, torch.zeros_like(problem.X))
-            fit = fit_collapsed(fitted, rows, max_iter=max_iter, tolerance=tolerance, banded_noise=banded)
+            fit = _collapsed_from_two_starts(fitted, structure, rows, banded, prefit_state, prefit_values,
+                                             disagreement, max_iter=max_iter, tolerance=tolerance)
             warn_at_bounds(fitted.structure)
             bound = _total_bound(fitted, problem, banded)
         else:
@@ -205,6 +208,32 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         warnings.warn(message, UserWarning, stacklevel=2)
     return Identification(fitted, structure, problem.standardisation, estimate, list(dict.fromkeys(messages)),
                           time.perf_counter() - began, info, objective=bound if variational else None)
+
+
+def _collapsed_from_two_starts(model: VariationalPHSModel, structure: PHSStructure, rows: TensorDataset,
+                               noise: BandedNoise,
+                               prefit_state: dict[str, Tensor], prefit_values: dict[str, Tensor], factor: float,
+                               **options: Any) -> Any:
+    """The variational model's collapsed fit (:func:`fit_collapsed` with the banded ``noise``) from the coarse fit's
+    entries; when an entry then differs from the pre-fit's by more than ``factor`` (the coarse fit, on few rows of
+    long trajectories, can leave an entry at a bound where its gradient vanishes), also from the pre-fit's entries
+    (``prefit_state`` of ``structure``, the model's entries in place), keeping the start with the higher bound (as
+    ``fit_exact``'s starts do)."""
+    initial = copy.deepcopy(model.state_dict())
+    fit = fit_collapsed(model, rows, banded_noise=noise, **options)
+    if not entry_disagreements(structure, prefit_values, factor):
+        return fit
+    first = (fit, copy.deepcopy(model.state_dict()))
+    model.load_state_dict(initial)
+    structure.load_state_dict(prefit_state)
+    try:
+        fit = fit_collapsed(model, rows, banded_noise=noise, **options)
+    except FloatingPointError:
+        fit = None
+    if fit is None or not fit.loss < first[0].loss:
+        model.load_state_dict(first[1])
+        return first[0]
+    return fit
 
 
 def _total_bound(model: VariationalPHSModel, problem: RecipeProblem, noise: BandedNoise) -> Callable[[], Tensor]:
