@@ -39,6 +39,7 @@ from .bounds import warn_at_bounds
 from .collapsed import collapsed_bound, fit_collapsed
 from .exact import fit_exact
 from .identification import Identification
+from .optimizers import best_of_starts
 from .recipe import (
     NOISE_MODELS,
     NoiseModel,
@@ -225,10 +226,10 @@ def _collapsed_from_two_starts(model: VariationalPHSModel, structure: PHSStructu
         return fit
     first = (fit, copy.deepcopy(model.state_dict()))
     model.load_state_dict(initial)
-    structure.load_state_dict(prefit_state)
-    try:
-        fit = fit_collapsed(model, rows, banded_noise=noise, **options)
-    except FloatingPointError:
+    try:  # (the start mechanism of every fit; it skips a start that breaks down numerically)
+        fit = best_of_starts(model, [lambda m: structure.load_state_dict(prefit_state)],
+                             lambda m: fit_collapsed(m, rows, banded_noise=noise, **options))
+    except FloatingPointError:  # (raised when its one start broke down)
         fit = None
     if fit is None or not fit.loss < first[0].loss:
         model.load_state_dict(first[1])
