@@ -3,9 +3,8 @@
 #
 #   phs-torch compose --config composite_motor_load.yaml --out motor_load.npz
 #
-# Both parts are known here, so the config runs as it is; a learned part is a file instead, e.g.
-#   - {name: load, identification: load.pt, ports: [drive]}      # written by phs-torch identify
-#   - {name: load, checkpoint: load.ckpt, ports: [drive]}        # written by phs-torch fit
+# Both parts are known here, so the config runs as it is; a learned part is a checkpoint instead, e.g.
+#   - {name: load, checkpoint: load.ckpt, ports: [drive]}        # written by phs-torch identify or phs-torch fit
 # The composite's state stacks the parts' states (motor.x0, motor.x1, load.x0, load.x1); its inputs are the
 # ports left free (motor.voltage), in the parts' order.
 parts:

@@ -39,9 +39,9 @@ _SOURCES: dict[str, str] = {
     **dict.fromkeys([
         'FitResult', 'Identification', 'StructurePosterior', 'VariationalFitResult',
         'collapsed_bound', 'exact_mll_loss', 'fit_collapsed', 'fit_exact', 'fit_variational',
-        'identify', 'laplace_structure', 'load_identification', 'save_identification',
-        'variational_elbo_loss',
+        'identify', 'laplace_structure', 'variational_elbo_loss',
     ], "training"),
+    **dict.fromkeys(['load_identification', 'load_phs_checkpoint', 'save_identification'], "lightning"),
 }
 
 if TYPE_CHECKING:  # what static checkers and IDEs see: the same names, imported eagerly
@@ -83,10 +83,9 @@ if TYPE_CHECKING:  # what static checkers and IDEs see: the same names, imported
         fit_variational,
         identify,
         laplace_structure,
-        load_identification,
-        save_identification,
         variational_elbo_loss,
     )
+    from .lightning import load_identification, load_phs_checkpoint, save_identification
 
 
 def __getattr__(name: str) -> Any:
@@ -144,6 +143,7 @@ __all__ = [
     "laplace_structure",
     "linear_start",
     "load_identification",
+    "load_phs_checkpoint",
     "measured_derivatives",
     "prepare_data",
     "rollout",

@@ -20,9 +20,8 @@ docs/composition.md)::
     num_samples: 64
     seed: 0
 
-``known`` names a function ``module:function`` returning a :class:`~phs_torch.systems.KnownPHS`; ``identification``
-a file of ``phs-torch identify`` (:func:`~phs_torch.training.load_identification`), ``checkpoint`` one of
-``phs-torch fit``. The output ``.npz`` holds ``t (T,)``, ``mean``, ``lower``, ``upper`` (the 95 % band) ``(T, n)``,
+``known`` names a function ``module:function`` returning a :class:`~phs_torch.systems.KnownPHS`; ``checkpoint``
+a checkpoint of ``phs-torch fit`` or ``phs-torch identify`` (one format, :func:`~phs_torch.lightning.load_phs_checkpoint`). The output ``.npz`` holds ``t (T,)``, ``mean``, ``lower``, ``upper`` (the 95 % band) ``(T, n)``,
 ``samples (T, S, n)``, ``state_names``, ``ports`` and ``energy_residual`` (the largest energy-balance residual of
 the samples, :func:`~phs_torch.composition.energy_balance`).
 """
@@ -44,7 +43,6 @@ from ..dynamics import RecordedInput, time_grid
 from ..errors import ConfigError
 from ..lightning import load_phs_checkpoint
 from ..systems import KnownPHS
-from ..training import load_identification
 from .configs import resolve_config
 
 __all__ = ["build_composite", "main", "read_composite_config"]
@@ -85,11 +83,11 @@ def _known_system(name: str, target: Any) -> KnownPHS:
 
 def _part(spec: Any, k: int) -> KnownPart | LearnedPart:
     if not isinstance(spec, dict) or "name" not in spec:
-        raise ConfigError(f"parts[{k}] must be a mapping with a name and one of known, identification, checkpoint")
+        raise ConfigError(f"parts[{k}] must be a mapping with a name and one of known, checkpoint")
     name = spec["name"]
-    kinds = [key for key in ("known", "identification", "checkpoint") if key in spec]
+    kinds = [key for key in ("known", "checkpoint") if key in spec]
     if len(kinds) != 1:
-        raise ConfigError(f"parts.{name}: give exactly one of known, identification, checkpoint; got {kinds or 'none'}")
+        raise ConfigError(f"parts.{name}: give exactly one of known, checkpoint; got {kinds or 'none'}")
     unknown = set(spec) - {"name", "ports", "structure_posterior", kinds[0]}
     if unknown:
         raise ConfigError(f"parts.{name}: unknown key(s) {sorted(unknown)}")
@@ -99,7 +97,7 @@ def _part(spec: Any, k: int) -> KnownPart | LearnedPart:
     path = spec[kinds[0]]
     if not Path(str(path)).is_file():
         raise ConfigError(f"parts.{name}.{kinds[0]}: file not found: {path}")
-    model = load_identification(path) if kinds[0] == "identification" else load_phs_checkpoint(path).model
+    model = load_phs_checkpoint(path).model
     return LearnedPart(name, model, ports=ports, structure_posterior=spec.get("structure_posterior", "auto"))
 
 

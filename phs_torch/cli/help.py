@@ -18,8 +18,8 @@ COMMANDS: dict[str, str] = {
     "validate": "derivative RMSE of a checkpoint on the config's validation trajectories",
     "test": "the same on the test split (the validation trajectories)",
     "predict": "posterior dx/dt and H (with variances) at the data's states -> predictions.npz",
-    "identify": "robust identification (phs_torch.training.identify) from a config -> identification .pt + summary",
-    "rollout": "trajectories of a checkpoint (or identification) from initial states (constant input), with bands -> .npz + .png",
+    "identify": "the one recipe from Python's identify() options, from a config -> checkpoint .ckpt + summary",
+    "rollout": "trajectories of a checkpoint (fit or identify) from initial states (constant input), with bands -> .npz + .png",
     "simulate": "a checkpoint driven by a recorded input signal (t, u from an .npz), with bands -> .npz + .png",
     "compose": "a composite of learned and known PHS parts from a YAML config, driven, with bands -> .npz",
 }

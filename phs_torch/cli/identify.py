@@ -5,16 +5,16 @@ derivatives ``dx``, ``dx_var`` are used when the file has them, ``--data.derivat
 system's data set, identifies H and the learnable J/R/G entries of the config's structure,
 prints the entries with their standard errors and every warning, and writes
 
-* the identification file (``--out``, ``.pt``; :func:`phs_torch.training.load_identification` reads it back
-  exactly, and ``phs-torch rollout --ckpt_path`` integrates it with calibrated bands,
-  :func:`phs_torch.bands.sample_identified`);
+* the checkpoint (``--out``, ``.ckpt``): the one file format of ``phs-torch fit``, so ``phs-torch rollout``,
+  ``simulate`` and ``compose`` read it as any fit's checkpoint, and :func:`phs_torch.load_identification` reads
+  the identification back exactly (:mod:`phs_torch.lightning.identification`);
 * a JSON summary next to it (``--summary``): entries, standard errors, warnings, timings.
 
 Example::
 
     phs-torch identify --config magnet_identify
-    phs-torch identify --config magnet_identify --data.path my_data.npz --out my_system.pt
-    phs-torch rollout --ckpt_path magnet_identify.pt --x0 "[-3, 0]" --t_end 100 --num_samples 64 --out rollout.npz
+    phs-torch identify --config magnet_identify --data.path my_data.npz --out my_system.ckpt
+    phs-torch rollout --ckpt_path magnet_identify.ckpt --x0 "[-3, 0]" --t_end 100 --num_samples 64 --out rollout.npz
 """
 
 from __future__ import annotations
@@ -29,25 +29,17 @@ from typing import Any, Literal
 import torch
 from jsonargparse import ActionConfigFile, ArgumentParser
 
-from ..bands import quantiles, sample_identified
 from ..errors import ConfigError
+from ..lightning import save_identification
 from ..settings import NUM_THREADS_ENV, apply_thread_policy
 from ..structure import build_structure, named_entries
-from ..systems import CASES, MEASURED, get_case
-from ..training import (
-    Identification,
-    identify,
-    load_identification,
-    read_identification_file,
-    save_identification,
-)
+from ..systems import MEASURED, get_case
+from ..training import Identification, identify
 from ..trajectories import read_trajectory_file, trajectory_set
 from .configs import resolve_config_arguments
-from .integration import CheckpointInfo, Integrated, inspect_checkpoint
 from .outputs import claimed_outputs, write_atomically
 
-__all__ = ["IDENTIFY_OPTIONS", "identify_from_config", "inspect_identification", "inspect_model_file", "main",
-           "read_trajectories", "rollout_identification"]
+__all__ = ["IDENTIFY_OPTIONS", "identify_from_config", "main", "read_trajectories"]
 
 #: identify()'s keyword arguments a config may set (``options:``), with their defaults
 IDENTIFY_OPTIONS: dict[str, Any] = {
@@ -60,8 +52,8 @@ def build_parser() -> ArgumentParser:
     parser = ArgumentParser(prog="phs-torch identify", description=(
         "Identify H and the learnable J/R/G entries of a port-Hamiltonian system from noisy trajectories "
         "(phs_torch.training.identify: Matern-5/2 time-GP derivatives with their joint error model, units "
-        "standardised, polynomial pre-fit start, exact marginal likelihood); writes the identification (.pt) "
-        "and a JSON summary."))
+        "standardised, polynomial pre-fit start, exact marginal likelihood); writes a checkpoint (.ckpt, "
+        "the format of phs-torch fit) and a JSON summary."))
     parser.add_argument("--config", action=ActionConfigFile, help="a YAML file with these options (or a shipped config's name)")
     parser.add_argument("--structure", type=dict, required=True, help="the structure spec (n, J, R, G; see phs-torch fit --help)")
     parser.add_argument("--data.path", type=str | None, default=None, help="a trajectory file (.npz or .csv: t, x, [u, trajectory])")
@@ -73,7 +65,7 @@ def build_parser() -> ArgumentParser:
                              "estimate; measured")
     parser.add_argument("--options", type=dict, default={},
                         help=f"identify()'s keyword arguments, e.g. {{time_kernel: matern72}}: {', '.join(IDENTIFY_OPTIONS)}")
-    parser.add_argument("--out", type=str, default="identification.pt", help="the identification file (.pt)")
+    parser.add_argument("--out", type=str, default="identification.ckpt", help="the checkpoint (.ckpt)")
     parser.add_argument("--summary", type=str | None, default=None, help="the JSON summary (default: --out with .json)")
     parser.add_argument("--overwrite", type=bool, default=False, help="replace --out and --summary when they exist (default: refuse)")
     parser.add_argument("--num_threads", type=int | None, default=None,
@@ -104,14 +96,14 @@ def _check_options(options: dict[str, Any]) -> dict[str, Any]:
 
 
 def identify_from_config(structure: dict[str, Any], data: dict[str, Any], options: dict[str, Any] | None = None,
-                         out: str | Path = "identification.pt", summary: str | Path | None = None,
+                         out: str | Path = "identification.ckpt", summary: str | Path | None = None,
                          overwrite: bool = False) -> Identification:
     """What ``phs-torch identify`` does (see the module doc); returns the identification. ``out`` and ``summary``
     are refused when they exist unless ``overwrite``, and locked while the command runs
     (:func:`~phs_torch.cli.outputs.claimed_outputs`)."""
     out = Path(out)
-    if out.suffix != ".pt":
-        raise ConfigError(f"out: must end in .pt; got {out}")
+    if out.suffix != ".ckpt":
+        raise ConfigError(f"out: must end in .ckpt (a checkpoint, the format of phs-torch fit); got {out}")
     summary = out.with_suffix(".json") if summary is None else Path(summary)
     if summary.suffix != ".json":
         raise ConfigError(f"summary: must end in .json; got {summary}")
@@ -151,13 +143,13 @@ def _identify(structure: dict[str, Any], data: dict[str, Any], kwargs: dict[str,
             if isinstance(err, ConfigError) or not any(name in str(err) for name in kwargs):
                 raise
             raise ConfigError(f"options: {err}") from None
-    write_atomically(out, lambda tmp: save_identification(
-        ident, tmp, structure_spec=structure, source=data.get("source") if data.get("path") is None else None))
+    origin = {key: data.get(key) for key in ("path", "source", "source_options")}
+    write_atomically(out, lambda tmp: save_identification(ident, tmp, structure_spec=structure, source=origin))
     report = _report(ident, source, time.perf_counter() - began)
     write_atomically(summary, lambda tmp: tmp.write_text(json.dumps(report, indent=2) + "\n"))
     for line in _lines(report):
         print(line)
-    print(f"[phs_torch] identification written to {out}, summary to {summary}", flush=True)
+    print(f"[phs_torch] checkpoint written to {out}, summary to {summary}", flush=True)
     return ident
 
 
@@ -191,65 +183,3 @@ def main(argv: list[str] | None = None) -> Identification:
         raise ConfigError(str(err)) from None
     return identify_from_config(options["structure"], options["data"], options["options"], options["out"], options["summary"],
                                 overwrite=options["overwrite"])
-
-
-# ------------------------------------------------------------------ rollout of an identification file
-def inspect_identification(path: str | Path, archive: dict[str, Any] | None = None) -> CheckpointInfo:
-    """The facts ``rollout`` checks its options against, for an identification file (``archive``: the file's,
-    if already read)."""
-    archive = read_identification_file(path, mmap=True) if archive is None else archive
-    saved, source = archive["structure"], archive.get("source")
-    case = None
-    if source in CASES:  # data simulated from a known system: its true trajectories go in the plots and outputs
-        candidate = get_case(source, "source (of the identification)")
-        system = candidate.system()
-        case = candidate if (system.n, system.structure.m) == (saved["n"], saved["m"]) else None
-    train_u = (archive.get("payload") or {}).get("train_u")  # in the data's units (the standardisation keeps u)
-    input_range = None if train_u is None or not saved["m"] else (train_u.amin(0).to(torch.float64),
-                                                                   train_u.amax(0).to(torch.float64))
-    return CheckpointInfo(str(path), saved["n"], saved["m"], True, case, identification=True, input_range=input_range)
-
-
-def inspect_model_file(path: str | Path) -> CheckpointInfo:
-    """The facts of an identification file, or else of a checkpoint
-    (:func:`~phs_torch.cli.integration.inspect_checkpoint`, whose errors name what is wrong with it); the file is
-    read once (its tensors mapped, not loaded)."""
-    try:
-        archive = read_identification_file(path, mmap=True)
-    except ConfigError:
-        return inspect_checkpoint(path)
-    return inspect_identification(path, archive)
-
-
-def rollout_identification(path: str | Path, x0: Any, t: Any, u: Any, *, num_samples: int, seed: int, level: float,
-                           structure_posterior: str, num_features: int | None, solver: dict[str, Any],
-                           device: torch.device | str = "cpu") -> Integrated:
-    """The posterior-mean trajectory of the identification in ``path`` and, with samples, the central ``level``
-    band of :func:`~phs_torch.bands.sample_identified` (``structure_posterior``: auto, none or laplace); all in
-    the data's units, on ``device``; ``solver``: torchdiffeq's method and tolerances, for both."""
-    saved = read_identification_file(path, mmap=True)
-    if num_samples and saved["hamiltonian_kernel"] != "se":
-        raise ConfigError(f"num_samples: {path} has a {saved['hamiltonian_kernel']} prior on H, for which the library "
-                          "draws no sample paths; use --num_samples 0")
-    if structure_posterior == "laplace" and not saved["structure"]["constant"]:
-        raise ConfigError("structure_posterior: 'laplace' needs a constant structure; this identification's J/R depend "
-                          "on the state (use auto or none)")
-    ident = load_identification(path, map_location=device)
-    x0, t = torch.as_tensor(x0, dtype=torch.float64).to(device), torch.as_tensor(t, dtype=torch.float64).to(device)
-    if u is not None and hasattr(u, "to"):  # a constant input or a RecordedInput
-        u = u.to(device)
-    mean = ident.rollout(x0, t, u, **solver)
-    if num_samples == 0:
-        return Integrated(t, mean, mean, mean, mean, mean.new_zeros(mean.shape[0], 0, *mean.shape[1:]))
-    options: dict[str, Any] = {"structure_posterior": {"none": None}.get(structure_posterior, structure_posterior)}
-    if num_features is not None:
-        options["num_features"] = num_features
-    options.update(solver)
-    try:
-        samples = sample_identified(ident, x0, t, u, num_samples=num_samples, seed=seed, **options)
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"num_samples: sampled rollouts are not available for this identification ({err}); "
-                          "use --num_samples 0") from None
-    p = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=samples.dtype, device=samples.device)
-    lower, upper = quantiles(samples, p, dim=1)
-    return Integrated(t, mean, samples.mean(1), lower, upper, samples, "H samples")

@@ -48,8 +48,7 @@ class CheckpointInfo:
     """What a checkpoint says about its model: ``n``, ``m``, whether it is exact, the known system
     its data were simulated from (None for a user's file) and, for a model trained in the standardised
     units of second-order data, those units (states, times and inputs are converted at the boundary:
-    the user's x0, t, u and the outputs are in the data's units, state ``(q, q')``). ``identification``: the
-    file is an identification (``phs-torch identify``), whose model works in the data's units itself.
+    the user's x0, t, u and the outputs are in the data's units, state ``(q, q')``).
     ``input_range``: the training inputs' lowest and highest value per channel ``(m,)`` in the model's units
     (None when the file does not record them)."""
 
@@ -59,7 +58,6 @@ class CheckpointInfo:
     exact: bool
     case: KnownCase | None
     units: SecondOrderUnits | None = None
-    identification: bool = False
     input_range: tuple[Tensor, Tensor] | None = None  # the training inputs' (low, high) per channel, model units
     training_data: dict[str, Any] | None = None  # the datamodule's path, source, source_options (a checkpoint's)
 

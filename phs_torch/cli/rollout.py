@@ -38,8 +38,7 @@ from ..dynamics import time_grid
 from ..errors import ConfigError
 from ..lightning import load_phs_checkpoint
 from .checks import check_device, check_grid, check_memory, check_sampling, check_solver, check_states
-from .identify import inspect_model_file, rollout_identification
-from .integration import check_input_range, check_posterior, integrate, sample_options, true_trajectory, write_outputs
+from .integration import check_input_range, inspect_checkpoint, check_posterior, integrate, sample_options, true_trajectory, write_outputs
 from .options import build_parser, claimed, parse_command
 from .overlay import read_overlay
 
@@ -48,7 +47,7 @@ __all__ = ["main", "rollout_checkpoint"]
 RolloutResult = dict[str, np.ndarray]
 
 _OWN: list[tuple[str, Any, Any, str]] = [
-    ("ckpt_path", str, ..., "a checkpoint written by phs-torch fit, or an identification file by phs-torch identify"),
+    ("ckpt_path", str, ..., "a checkpoint written by phs-torch fit or phs-torch identify"),
     ("x0", list[float] | list[list[float]], ..., 'the initial state, n numbers ("[-3, 0]"), or several ("[[-3, 0], [2, 1]]")'),
     ("t_end", float, 100.0, "the last output time"),
     ("dt", float, 0.01, "the step of the output times t_start, t_start + dt, ..., t_end (the solver's steps are adaptive)"),
@@ -65,7 +64,7 @@ def _prepare(ckpt_path: str, x0: Any, t_end: float, dt: float, t_start: float, u
     solver = check_solver(method, rtol, atol)
     dev = check_device(device)
     points = check_grid(t_end, dt, t_start)
-    info = inspect_model_file(ckpt_path)
+    info = inspect_checkpoint(ckpt_path)
     x0_t = check_states(x0, info.n)
     check_posterior(structure_posterior, info)
     u_t = None
@@ -105,17 +104,12 @@ def rollout_checkpoint(
                        method, rtol, atol, device)
     t = time_grid(t_end, dt, t_start)
     u_t, info = checked["u"], checked["info"]
-    if info.identification:  # in the data's units already
-        result = rollout_identification(ckpt_path, checked["x0"], t, u_t, num_samples=num_samples, seed=seed,
-                                        level=level, structure_posterior=structure_posterior,
-                                        num_features=num_features, solver=checked["solver"], device=checked["device"])
-    else:
-        module = load_phs_checkpoint(ckpt_path, map_location=checked["device"])
-        model_u = None if u_t is None else info.model_inputs(u_t).to(checked["device"])
-        result = integrate(module, info.model_states(checked["x0"]), info.model_time(t), model_u,
-                           num_samples=num_samples, seed=seed, level=level,
-                           sample_options=sample_options(structure_posterior, num_features),
-                           solver=checked["solver"], progress=progress, process_noise=process_noise)
+    module = load_phs_checkpoint(ckpt_path, map_location=checked["device"])
+    model_u = None if u_t is None else info.model_inputs(u_t).to(checked["device"])
+    result = integrate(module, info.model_states(checked["x0"]), info.model_time(t), model_u,
+                       num_samples=num_samples, seed=seed, level=level,
+                       sample_options=sample_options(structure_posterior, num_features),
+                       solver=checked["solver"], progress=progress, process_noise=process_noise)
     truth = true_trajectory(info, checked["x0"], t, u_t)
     arrays: RolloutResult = {
         "t": t.numpy(),
@@ -148,8 +142,8 @@ def main(argv: list[str] | None = None) -> Path:
     with claimed(outputs):
         measured = None
         if outputs["overlay"] is not None:  # checked before the work, also without a plot
-            measured = read_overlay(outputs["overlay"], outputs["overlay_trajectory"], inspect_model_file(options["ckpt_path"]))
+            measured = read_overlay(outputs["overlay"], outputs["overlay_trajectory"], inspect_checkpoint(options["ckpt_path"]))
         arrays = rollout_checkpoint(**options)
         return write_outputs(arrays, arrays, outputs["out"], outputs["png"], plot=outputs["plot"],
-                             info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="rollout",
+                             info=inspect_checkpoint(options["ckpt_path"]), truth=arrays.get("truth"), what="rollout",
                              measured=measured)

@@ -45,10 +45,10 @@ from ..errors import ConfigError
 from ..lightning import load_phs_checkpoint
 from .checks import check_device, check_memory, check_sampling, check_solver, check_states
 from ..trajectories import read_npz_file
-from .identify import inspect_model_file, rollout_identification
 from .integration import (
     CheckpointInfo,
     check_input_range,
+    inspect_checkpoint,
     check_posterior,
     integrate,
     sample_options,
@@ -61,7 +61,7 @@ from .overlay import read_overlay
 __all__ = ["InputFile", "main", "read_input_file", "simulate_checkpoint"]
 
 _OWN: list[tuple[str, Any, Any, str]] = [
-    ("ckpt_path", str, ..., "a checkpoint written by phs-torch fit, or an identification file by phs-torch identify"),
+    ("ckpt_path", str, ..., "a checkpoint written by phs-torch fit or phs-torch identify"),
     ("input", str, ..., "an .npz with t (T,), u (T, m) (or (T,) for m = 1) and optionally x0 (n,)"),
     ("x0", list[float] | None, None, "the initial state, n numbers (default: the file's x0, else x = 0)"),
     ("interpolation", Literal["zoh", "linear", "cubic"] | None, None,
@@ -139,7 +139,7 @@ def simulate_checkpoint(
     if interpolation is not None and interpolation not in INTERPOLATIONS:
         raise ConfigError(f"interpolation: must be one of {', '.join(INTERPOLATIONS)}; got {interpolation!r}")
     dev = check_device(device)
-    info = inspect_model_file(ckpt_path)
+    info = inspect_checkpoint(ckpt_path)
     check_posterior(structure_posterior, info)
     arrays = read_input_file(input, info)
     if x0 is not None:
@@ -159,16 +159,11 @@ def simulate_checkpoint(
         u = RecordedInput(t, recorded, **kwargs)
         # a model trained in standardised units sees the input in them: its time and values converted
         model_u = u if info.units is None else RecordedInput(info.model_time(t), info.model_inputs(recorded), **kwargs)
-    if info.identification:  # in the data's units already
-        result = rollout_identification(ckpt_path, start, t, u, num_samples=num_samples, seed=seed, level=level,
-                                        structure_posterior=structure_posterior, num_features=num_features, solver=solver,
-                                        device=dev)
-    else:
-        module = load_phs_checkpoint(ckpt_path, map_location=dev)
-        result = integrate(module, info.model_states(start), info.model_time(t), None if model_u is None else model_u.to(dev),
-                           num_samples=num_samples, seed=seed, level=level,
-                           sample_options=sample_options(structure_posterior, num_features), solver=solver, progress=progress,
-                           process_noise=process_noise)
+    module = load_phs_checkpoint(ckpt_path, map_location=dev)
+    result = integrate(module, info.model_states(start), info.model_time(t), None if model_u is None else model_u.to(dev),
+                       num_samples=num_samples, seed=seed, level=level,
+                       sample_options=sample_options(structure_posterior, num_features), solver=solver, progress=progress,
+                       process_noise=process_noise)
     out = {
         "t": arrays["t"],
         "mean": info.data_states(result.mean).cpu().numpy(),
@@ -201,9 +196,9 @@ def main(argv: list[str] | None = None) -> Path:
     with claimed(outputs):
         measured = None
         if outputs["overlay"] is not None:  # checked before the work, also without a plot
-            measured = read_overlay(outputs["overlay"], outputs["overlay_trajectory"], inspect_model_file(options["ckpt_path"]))
+            measured = read_overlay(outputs["overlay"], outputs["overlay_trajectory"], inspect_checkpoint(options["ckpt_path"]))
         arrays = simulate_checkpoint(**options)
         return write_outputs(arrays, arrays, outputs["out"], outputs["png"], plot=outputs["plot"],
-                             info=inspect_model_file(options["ckpt_path"]), truth=arrays.get("truth"), what="simulation",
+                             info=inspect_checkpoint(options["ckpt_path"]), truth=arrays.get("truth"), what="simulation",
                              title=f"response to {Path(options['input']).name} from x(0) = {arrays['x0'].tolist()}",
                              measured=measured)

@@ -13,7 +13,9 @@
   states in checkpoints; :class:`PredictionFileWriter`: ``predictions.npz`` of ``trainer.predict``;
 * :func:`allocate_version`, :class:`RunCSVLogger`: run folders no other run takes, logs that a
   resumed run continues;
-* :func:`load_phs_checkpoint`: rebuild a trained module from its checkpoint (allowlisted classes only).
+* :func:`load_phs_checkpoint`: rebuild a trained module from its checkpoint (allowlisted classes only);
+  :func:`save_identification` / :func:`load_identification`: an :func:`~phs_torch.training.identify` result in the
+  same checkpoint format.
 
 The ``phs-torch`` command is :mod:`phs_torch.cli`.
 """
@@ -31,6 +33,7 @@ from .checkpoint import (
 from .datamodule import PHSDataModule, PHSPointDataset
 from .entries import LearnedEntry, learned_entries
 from .exact import ExactPHSLightningModule
+from .identification import load_identification, save_identification
 from .predictions import PredictionFileWriter
 from .progress import EvaluationBar, TimeBar
 from .rng_state import RandomStateCheckpoint
@@ -65,9 +68,11 @@ __all__ = [
     "known_system_metrics",
     "latest_checkpoint",
     "learned_entries",
+    "load_identification",
     "load_phs_checkpoint",
     "read_checkpoint",
     "register_checkpoint_class",
     "run_directory",
+    "save_identification",
     "version_of",
 ]

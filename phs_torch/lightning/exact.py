@@ -41,6 +41,7 @@ from ..training import (
     coarse_fit,
     entry_values,
     exact_mll_loss,
+    hamiltonian_base_kernel,
     lbfgs,
     marginal_closure,
     prefit_start,
@@ -75,6 +76,8 @@ class ExactPHSLightningModule(PHSLightningModule):
             ``learn_additional_noise``); else one learned i.i.d. noise.
         refine: the simulation-error refinement after the last epoch (:mod:`phs_torch.lightning.refinement`; the
             paper recipe), e.g. ``{window_length: 32, steps: 60}``; None: none.
+        hamiltonian_kernel: the GP prior's kernel of H in the robust recipe, ``"se"`` (default) or ``"matern52"``
+            (:func:`~phs_torch.training.identify`).
     """
 
     model: ExactPHSModel | None
@@ -96,9 +99,10 @@ class ExactPHSLightningModule(PHSLightningModule):
         warn_rel_std: float = 0.25,
         disagreement: float = 3.0,
         refine: dict[str, Any] | None = None,
+        hamiltonian_kernel: Literal["se", "matern52"] = "se",
     ) -> None:
         super().__init__(structure)
-        check_recipe_settings(recipe, start, noise, coarse_points)
+        check_recipe_settings(recipe, start, noise, coarse_points, hamiltonian_kernel)
         if max_iter < 1:
             raise ConfigError(f"model.max_iter: must be a positive int; got {max_iter}")
         if lr <= 0:
@@ -127,7 +131,7 @@ class ExactPHSLightningModule(PHSLightningModule):
                                          start=hp.start)
         self._recipe_state = {"problem": problem, "jacobian": prefit.jacobian, "prefit": entry_values(structure)}
         self.fit_warnings = list(prefit.warnings)
-        return recipe_model(problem, structure, prefit.jacobian)
+        return recipe_model(problem, structure, prefit.jacobian, hamiltonian_kernel=hp.hamiltonian_kernel)
 
     def initial_fit(self, data: PHSData) -> None:
         """The robust recipe's first fit on a thinned subset: its values start the training steps, its vector
@@ -138,7 +142,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         problem = recipe["problem"]
         state, jacobian, evaluations = coarse_fit(problem, model.data_structure, recipe["jacobian"],
                                                   coarse_points=hp.coarse_points, max_iter=hp.max_iter,
-                                                  tolerance=hp.tolerance)
+                                                  tolerance=hp.tolerance, hamiltonian_kernel=hp.hamiltonian_kernel)
         model.likelihood.set_covariance(problem.noise_covariance(jacobian))
         model.load_state_dict(state, strict=False)
         self.evaluations += evaluations
@@ -153,7 +157,10 @@ class ExactPHSLightningModule(PHSLightningModule):
             n = self.structure_spec["n"]
             payload.update(train_dx=payload["train_targets"].reshape(-1, n), train_u=None)
         try:
-            model = ExactPHSModel.from_payload(payload, self.new_structure(),
+            x = payload.get("train_x")
+            base = None if not isinstance(x, Tensor) else hamiltonian_base_kernel(
+                self.hparams.get("hamiltonian_kernel", "se"), self.structure_spec["n"], x)
+            model = ExactPHSModel.from_payload(payload, self.new_structure(), base_kernel=base,
                                                learn_additional_noise=self.hparams.learn_additional_noise)
         except (ValueError, KeyError, TypeError) as err:
             raise ConfigError(f"checkpoint: {err}") from err

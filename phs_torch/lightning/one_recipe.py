@@ -26,7 +26,7 @@ from ..training import (
 __all__ = ["check_recipe_settings", "recipe_checks", "recipe_problem"]
 
 
-def check_recipe_settings(recipe: str, start: str, noise: str, coarse_points: int) -> None:
+def check_recipe_settings(recipe: str, start: str, noise: str, coarse_points: int, hamiltonian_kernel: str = "se") -> None:
     """The settings both modules share, refused with a :class:`~phs_torch.errors.ConfigError` naming the setting."""
     if recipe not in ("robust", "paper"):
         raise ConfigError(f"model.recipe: must be 'robust' (the one recipe) or 'paper'; got {recipe!r}")
@@ -36,6 +36,11 @@ def check_recipe_settings(recipe: str, start: str, noise: str, coarse_points: in
         raise ConfigError(f"model.noise: must be one of {list(NOISE_MODELS)}; got {noise!r}")
     if isinstance(coarse_points, bool) or not isinstance(coarse_points, int) or coarse_points < 10:
         raise ConfigError(f"model.coarse_points: must be an int >= 10; got {coarse_points!r}")
+    if hamiltonian_kernel not in ("se", "matern52"):
+        raise ConfigError(f"model.hamiltonian_kernel: must be 'se' or 'matern52'; got {hamiltonian_kernel!r}")
+    if hamiltonian_kernel != "se" and recipe != "robust":
+        raise ConfigError("model.hamiltonian_kernel: the paper recipe's prior on H is the SE kernel; "
+                          "'matern52' needs model.recipe: robust")
 
 
 def recipe_problem(data: PHSData, structure: PHSStructure, *, noise: str, degree: int, warn_rel_std: float,

@@ -52,6 +52,7 @@ from ..training import (
     collapsed_bound,
     collapsed_warm_start,
     entry_values,
+    hamiltonian_base_kernel,
     lbfgs,
     set_optimal_variational_distribution,
     split_variational_parameters,
@@ -107,6 +108,8 @@ class VariationalPHSLightningModule(PHSLightningModule):
         refine: the simulation-error refinement after the last epoch, e.g. ``{window_length: 32,
             windows_per_batch: 128, steps: 60, lr: 0.01}`` (:mod:`phs_torch.lightning.refinement`; the paper
             recipe; with a ``regression_noise`` that noise is refined too); None: none.
+        hamiltonian_kernel: the GP prior's kernel of H in the robust recipe, ``"se"`` (default) or ``"matern52"``
+            (:func:`~phs_torch.training.identify`).
     """
 
     model: VariationalPHSModel | None
@@ -138,9 +141,10 @@ class VariationalPHSLightningModule(PHSLightningModule):
         window: int = 256,
         band: int | None = None,
         refine: dict[str, Any] | None = None,
+        hamiltonian_kernel: Literal["se", "matern52"] = "se",
     ) -> None:
         super().__init__(structure)
-        check_recipe_settings(recipe, start, noise, coarse_points)
+        check_recipe_settings(recipe, start, noise, coarse_points, hamiltonian_kernel)
         if fit_mode is None:
             fit_mode = "collapsed" if recipe == "robust" else "elbo"
         if recipe == "robust":
@@ -222,7 +226,8 @@ class VariationalPHSLightningModule(PHSLightningModule):
             self._recipe_state = {"problem": problem, "jacobian": prefit.jacobian, "prefit": entry_values(structure)}
             self.fit_warnings = list(prefit.warnings)
             model, self.banded_noise = variational_recipe_model(problem, structure, prefit.jacobian, {},
-                                                                num_inducing=hp.num_inducing, seed=hp.inducing_seed)
+                                                                num_inducing=hp.num_inducing, seed=hp.inducing_seed,
+                                                                hamiltonian_kernel=hp.hamiltonian_kernel)
             return model
         self.units = None if data.units is None else data.units.to_dict()
         trajectory = data.estimate.trajectory
@@ -246,7 +251,8 @@ class VariationalPHSLightningModule(PHSLightningModule):
             model, recipe = self._require_model(), self._recipe_state
             problem = recipe["problem"]
             state, jacobian, _ = coarse_fit(problem, model.data_structure, recipe["jacobian"],
-                                            coarse_points=hp.coarse_points, max_iter=hp.max_iter)
+                                            coarse_points=hp.coarse_points, max_iter=hp.max_iter,
+                                            hamiltonian_kernel=hp.hamiltonian_kernel)
             start_hyperparameters(model, state)
             self.banded_noise = problem.banded_noise(jacobian)
             return
@@ -277,7 +283,8 @@ class VariationalPHSLightningModule(PHSLightningModule):
             options = self._model_options()
             if self.recipe == "robust":
                 options["learn_inducing_locations"] = False
-            self.model = VariationalPHSModel(Z, structure, **options)
+            base = hamiltonian_base_kernel(self.hparams.get("hamiltonian_kernel", "se"), n, Z)
+            self.model = VariationalPHSModel(Z, structure, base_kernel=base, **options)
 
     # ------------------------------------------------------------------ training
     def _mll(self) -> gpytorch.mlls.VariationalELBO:

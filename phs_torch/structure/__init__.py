@@ -8,7 +8,7 @@ from .matrices import ConstantMatrix, DiagonalDissipation, FactorDissipation, Sk
 from .naming import entry_labels, has_learnable_parameters, named_entries
 from .phs import PHSStructure
 from .standardised import Standardisation, StandardisedStructure, standardisation_from_data
-from .spec import build_structure, validate_structure_spec
+from .spec import build_structure, structure_spec, validate_structure_spec
 
 __all__ = [
     "ConstantMatrix",
@@ -25,5 +25,6 @@ __all__ = [
     "has_learnable_parameters",
     "named_entries",
     "standardisation_from_data",
+    "structure_spec",
     "validate_structure_spec",
 ]

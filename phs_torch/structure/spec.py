@@ -31,6 +31,9 @@ Fields (``n`` is required, everything else optional):
 
 Every error is a ``ValueError`` whose message starts with the field's path, e.g.
 ``structure.R.diagonal: ...``.
+
+:func:`structure_spec` is the inverse: the spec of a built structure (its current values, its learnable entries),
+so that a structure built in code can be stored in a checkpoint, which rebuilds its model from a spec.
 """
 
 from __future__ import annotations
@@ -39,14 +42,15 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
+from gpytorch.constraints import Positive
 
 from ..errors import StructureSpecError
 from ..validation import DEFAULT_DTYPE, check_psd, check_skew_symmetric
 from .inputs import InputMatrix
-from .matrices import DiagonalDissipation, FactorDissipation, SkewSymmetricMatrix
+from .matrices import ConstantMatrix, DiagonalDissipation, FactorDissipation, SkewSymmetricMatrix
 from .phs import PHSStructure
 
-__all__ = ["build_structure", "validate_structure_spec"]
+__all__ = ["build_structure", "structure_spec", "validate_structure_spec"]
 
 _TOP_FIELDS = ("n", "J", "R", "G")
 _J_FORMS = ("matrix", "upper", "learnable")
@@ -203,3 +207,46 @@ def build_structure(spec: Mapping[str, Any]) -> PHSStructure:
         return PHSStructure(n, J=J, R=R, G=G)
     except ValueError as err:  # a residual check of PHSStructure
         raise _fail("structure", str(err)) from err
+
+
+def structure_spec(structure: PHSStructure) -> dict[str, Any]:
+    """The spec (lists of floats and bools) from which :func:`build_structure` builds a structure of the same form as
+    ``structure``: its fixed values, the same learnable entries at the values they started from (a checkpoint's
+    state dict then sets the learned ones), so that the built structure's buffers equal ``structure``'s. A ValueError names the part that no spec describes: a state-dependent J, R or G (a module or callable
+    of the state), or a diagonal R whose entries have another constraint than the default ``Positive``."""
+    if not isinstance(structure, PHSStructure):
+        raise TypeError(f"`structure` must be a PHSStructure; got {type(structure).__name__}")
+    spec: dict[str, Any] = {"n": structure.n}
+    with torch.no_grad():
+        for field, module in (("J", structure.J), ("R", structure.R)):
+            spec[field] = _matrix_spec(field, module)
+        G = structure.G
+        if G is not None:
+            if not G.is_constant:
+                raise ValueError("`structure`: its G depends on the state (a callable or module), which a structure "
+                                 "spec cannot describe")
+            if G.entries is None:
+                spec["G"] = G.value.detach().cpu().tolist()
+            else:
+                spec["G"] = {"matrix": G.entries.fixed_values.reshape(G.n, G.m).cpu().tolist(),
+                             "learnable": G.entries.learnable_mask.reshape(G.n, G.m).cpu().tolist()}
+    return spec
+
+
+def _matrix_spec(field: str, module: Any) -> Any:
+    if isinstance(module, ConstantMatrix):
+        return module.value.detach().cpu().tolist()
+    if isinstance(module, SkewSymmetricMatrix):
+        return {"upper": module.entries.fixed_values.cpu().tolist(),
+                "learnable": module.entries.learnable_mask.cpu().tolist()}
+    if isinstance(module, DiagonalDissipation):
+        constraint = getattr(module.entries, "raw_learned_constraint", None)
+        if type(constraint) is not Positive:
+            raise ValueError(f"`structure`: its diagonal {field} has the constraint {type(constraint).__name__} on its "
+                             "learnable entries; a structure spec builds them with the default Positive")
+        return {"diagonal": module.entries.fixed_values.cpu().tolist(),
+                "learnable": module.entries.learnable_mask.cpu().tolist()}
+    if isinstance(module, FactorDissipation):
+        return {"factor": module().detach().cpu().tolist()}
+    raise ValueError(f"`structure`: its {field} is a {type(module).__name__} (state-dependent, or a module of your own), "
+                     "which a structure spec cannot describe")

@@ -1,8 +1,8 @@
 """Fitting GP-PHS models: exact marginal likelihood (full batch), the variational ELBO (minibatches),
 the collapsed sparse bound (full data, L-BFGS), multi-start, the Laplace approximation of J/R and the entries'
 standard errors, warnings for entries at a bound, the polynomial pre-fit start, explicit polynomial basis
-functions of H, and :func:`identify` (the robust default pipeline), saved and loaded by
-:func:`save_identification` / :func:`load_identification`."""
+functions of H, and :func:`identify` (the one recipe from Python; its result is saved as a checkpoint by
+:func:`phs_torch.lightning.save_identification`)."""
 
 from .basis import BasisPrior, basis_design, basis_marginal_loss, condition_on_basis
 from .bounds import AT_BOUND_RTOL, boundary_messages, warn_at_bounds
@@ -30,6 +30,7 @@ from .recipe import (
     coarse_fit,
     entry_disagreements,
     entry_values,
+    hamiltonian_base_kernel,
     recipe_model,
     standardised_problem,
     start_entries,
@@ -37,26 +38,17 @@ from .recipe import (
     variational_recipe_model,
 )
 from .results import FitResult, VariationalFitResult
-from .storage import (
-    IDENTIFICATION_FORMAT,
-    IdentificationFileError,
-    load_identification,
-    read_identification_file,
-    save_identification,
-)
 from .variational import fit_variational, variational_elbo_loss
 from .refine import RefineResult, ShootingWindows, refine_simulation, shooting_windows  # simulation-error refinement
 
 __all__ = [
     "AT_BOUND_RTOL",
-    "IDENTIFICATION_FORMAT",
     "NOISE_MODELS",
     "RecipeProblem",
     "VARIATIONAL_DEFAULTS",
     "BasisPrior",
     "FitResult",
     "Identification",
-    "IdentificationFileError",
     "PrefitResult",
     "start_hyperparameters",
     "variational_recipe_model",
@@ -80,17 +72,15 @@ __all__ = [
     "fit_collapsed",
     "fit_exact",
     "fit_variational",
+    "hamiltonian_base_kernel",
     "identify",
     "laplace_structure",
     "lbfgs",
-    "load_identification",
     "marginal_closure",
     "prefit_start",
     "prefit_structure",
-    "read_identification_file",
     "recipe_model",
     "refine_simulation",
-    "save_identification",
     "set_optimal_variational_distribution",
     "shooting_windows",
     "split_variational_parameters",

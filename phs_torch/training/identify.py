@@ -159,7 +159,12 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         raise ValueError("`hamiltonian_mean` must be a torch function of the states (..., n) -> (...), and it takes the "
                          "place of the basis functions (`basis_degree` must be None with it)")
     U = _stacked_inputs(t, u, structure.m)  # checked before the (seconds-long) derivative estimation
-    info: dict[str, Any] = {}
+    info: dict[str, Any] = {  # the settings a checkpoint keeps as its module's hyperparameters, the inputs' range
+        "options": dict(max_iter=max_iter, tolerance=tolerance, start=start, noise=noise, coarse_points=coarse_points,
+                        degree=degree, warn_rel_std=warn_rel_std, disagreement=disagreement, window=window, band=band,
+                        time_kernel=time_kernel, hamiltonian_kernel=hamiltonian_kernel, model=model),
+        "input_range": None if U is None else {"low": U.amin(0).tolist(), "high": U.amax(0).tolist()},
+    }
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         estimate, joint = estimate_with_error_model(t, x, time_kernel=time_kernel, dx=dx, dx_var=dx_var,
