@@ -41,7 +41,8 @@ from phs_torch.compat import Hyp, Model
 from phs_torch.derivatives import estimate_derivatives_matern
 from phs_torch.noise import DenseNoiseGaussianLikelihood
 from phs_torch.errors import DataFileError
-from phs_torch.training import IdentificationFileError, identify, load_identification, save_identification
+from phs_torch.lightning import CheckpointError, load_identification, save_identification
+from phs_torch.training import identify
 from phs_torch.trajectories import read_trajectory_file
 from phs_torch.dynamics import RecordedInput
 from phs_torch.systems import magnet_oscillator, magnet_training_data
@@ -307,13 +308,13 @@ def identification_file(tmp_path_factory) -> Path:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ident = identify(T, X, magnet(), U, max_iter=5)
-    return save_identification(ident, tmp_path_factory.mktemp("ident") / "magnet.pt", structure_spec=MAGNET_SPEC)
+    return save_identification(ident, tmp_path_factory.mktemp("ident") / "magnet.ckpt", structure_spec=MAGNET_SPEC)
 
 
 def _tampered(path: Path, out: Path, change: Callable[[dict], None]) -> Path:
-    archive = torch.load(path, weights_only=True)
-    change(archive)
-    torch.save(archive, out)
+    checkpoint = torch.load(path, weights_only=True)
+    change(checkpoint)
+    torch.save(checkpoint, out)
     return out
 
 
@@ -321,32 +322,36 @@ def _set_state(key: str, value: float) -> Callable[[dict], None]:
     return lambda a: a["state_dict"].__setitem__(key, torch.full_like(a["state_dict"][key], value))
 
 
+def _record(a: dict) -> dict:
+    return a["phs_torch"]["identification"]
+
+
 TAMPERED = [
-    ("unknown kernel", lambda a: a.__setitem__("hamiltonian_kernel", "matern32"),
-     r"its hamiltonian_kernel is 'matern32', none of the kernels the library stores \(se, matern52\)"),
-    ("zero scale", lambda a: a["standardisation"]["D"].__setitem__(0, 0.0), r"its standardisation's D must be finite and > 0"),
-    ("NaN time unit", lambda a: a["standardisation"].__setitem__("T", float("nan")), r"its standardisation's T must be finite and > 0"),
-    ("zero scale in the state_dict", _set_state("transform.D", 0.0), r"its state_dict entry transform\.D differs from its standardisation's D"),
-    ("NaN outputscale", _set_state("covar_module.base_kernel.raw_outputscale", float("nan")),
-     r"its state_dict entry 'covar_module\.base_kernel\.raw_outputscale' has NaN/inf values"),
-    ("extra key", lambda a: a.__setitem__("extra", 1), r"unknown entry \['extra'\]"),
-    ("extra estimate key", lambda a: a["estimate"].__setitem__("extra", 1), r"its estimate must be a dict of t, x, "),
-    ("NaN training state", lambda a: a["payload"]["train_x"].__setitem__((0, 0), float("nan")), r"its training data: `train_x` contains 1 NaN"),
+    ("unknown kernel", lambda a: a["hyper_parameters"].__setitem__("hamiltonian_kernel", "matern32"),
+     r"model\.hamiltonian_kernel: must be 'se' or 'matern52'; got 'matern32'"),
+    ("zero scale in the state_dict", _set_state("model.transform.D", 0.0), r"its units transform's D must be finite and > 0"),
+    ("NaN outputscale", _set_state("model.covar_module.base_kernel.raw_outputscale", float("nan")),
+     r"its state_dict entry 'model\.covar_module\.base_kernel\.raw_outputscale' has NaN/inf values"),
+    ("extra record key", lambda a: _record(a).__setitem__("extra", 1), r"its identification entry must hold estimate, "),
+    ("extra estimate key", lambda a: _record(a)["estimate"].__setitem__("extra", 1), r"its estimate must be a dict of t, x, "),
+    ("seconds not a number", lambda a: _record(a).__setitem__("seconds", "soon"), r"its seconds must be a number"),
+    ("NaN training state", lambda a: a["phs_torch"]["train_x"].__setitem__((0, 0), float("nan")), r"`train_x` contains 1 NaN"),
 ]
 
 
 @pytest.mark.parametrize("name, change, pattern", TAMPERED, ids=[c[0] for c in TAMPERED])
 def test_a_tampered_identification_file_is_refused_naming_it(identification_file, tmp_path, name, change, pattern) -> None:
-    path = _tampered(identification_file, tmp_path / "tampered.pt", change)
-    with pytest.raises(IdentificationFileError, match=rf"{tmp_path / 'tampered.pt'} is a damaged identification file: {pattern}"):
+    path = _tampered(identification_file, tmp_path / "tampered.ckpt", change)
+    with pytest.raises(CheckpointError, match=rf"{tmp_path / 'tampered.ckpt'} is (a )?damaged.*{pattern}"):
         load_identification(path)
 
 
 def test_a_pickle_bearing_archive_gets_no_weights_only_advice(identification_file, tmp_path) -> None:
-    path = _tampered(identification_file, tmp_path / "pickled.pt", lambda a: a.__setitem__("info", fractions.Fraction(1, 3)))
-    with pytest.raises(IdentificationFileError, match="holds Python objects other than tensors") as err:
+    path = _tampered(identification_file, tmp_path / "pickled.ckpt",
+                     lambda a: _record(a).__setitem__("info", fractions.Fraction(1, 3)))
+    with pytest.raises(CheckpointError, match="holds Python objects other than tensors") as err:
         load_identification(path)
-    assert "weights_only" not in str(err.value) and "pickled.pt" in str(err.value)
+    assert "weights_only" not in str(err.value) and "pickled.ckpt" in str(err.value)
 
 
 if __name__ == "__main__":  # the table of cases and messages

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from phs_torch.dynamics import RecordedInput
-from phs_torch.training import load_identification
+from phs_torch.lightning import load_identification
 from phs_torch.trajectories import write_trajectory_file
 from cli_helpers import pendulum_arrays, run_cli
 
@@ -25,7 +25,7 @@ torch.set_num_threads(1)
 def identified(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("identify")
     with contextlib.redirect_stdout(io.StringIO()) as printed:
-        ident = run_cli(["identify", "--config", "magnet_identify", "--out", str(tmp / "magnet.pt"), "--num_threads", "1"])
+        ident = run_cli(["identify", "--config", "magnet_identify", "--out", str(tmp / "magnet.ckpt"), "--num_threads", "1"])
     (tmp / "printed.txt").write_text(printed.getvalue())
     return tmp, ident
 
@@ -49,7 +49,7 @@ def test_identify_learns_the_magnet_damping_and_writes_its_file(identified):
     summary = json.loads((tmp / "magnet.json").read_text())
     r, se = summary["entries"]["R[2,2]"]["value"], summary["entries"]["R[2,2]"]["standard_error"]
     assert r == pytest.approx(0.1, rel=0.05) and 0 < se < 0.01 and summary["warnings"] == []
-    loaded = load_identification(tmp / "magnet.pt")  # the structure from the saved spec
+    loaded = load_identification(tmp / "magnet.ckpt")  # the structure from the saved spec
     assert float(loaded.structure.dissipation()[1, 1].detach()) == r == float(ident.structure.dissipation()[1, 1].detach())
     x = torch.tensor([[1.0, 0.5], [-2.0, 0.1]], dtype=torch.float64)
     assert torch.equal(loaded.hamiltonian(x), ident.hamiltonian(x))
@@ -57,19 +57,20 @@ def test_identify_learns_the_magnet_damping_and_writes_its_file(identified):
 
 def test_rollout_and_simulate_integrate_an_identification(identified):
     tmp, _ = identified
-    ident = load_identification(tmp / "magnet.pt")
-    run_cli(["rollout", "--ckpt_path", str(tmp / "magnet.pt"), "--x0", "[-3, 0]", "--t_end", "6", "--dt", "0.1",
+    ident = load_identification(tmp / "magnet.ckpt")
+    run_cli(["rollout", "--ckpt_path", str(tmp / "magnet.ckpt"), "--x0", "[-3, 0]", "--t_end", "6", "--dt", "0.1",
              "--num_samples", "40", "--out", str(tmp / "r.npz"), "--plot", "false", "--progress", "false"])
     out = np.load(tmp / "r.npz")
     t = torch.as_tensor(out["t"])
-    mean = ident.rollout(torch.tensor([-3.0, 0.0], dtype=torch.float64), t, method="dopri5")
-    # (at the default rtol 1e-6 two solves may take different steps: agreement to 1e-5, a model other than the
-    # file's moves the trajectory by more than 1e-3)
-    assert np.allclose(out["mean"], mean.numpy(), rtol=0, atol=1e-5) and out["samples"].shape == (61, 40, 2)
+    mean = ident.rollout(torch.tensor([-3.0, 0.0], dtype=torch.float64), t, method="dopri5", rtol=1e-7, atol=1e-9)
+    # (the command integrates the checkpoint's module at the library's rollout tolerances, rtol 1e-7: two solves
+    # may take different steps in the last bits, agreement to 1e-6; a model other than the file's moves the
+    # trajectory by more than 1e-3)
+    assert np.allclose(out["mean"], mean.numpy(), rtol=0, atol=1e-6) and out["samples"].shape == (61, 40, 2)
     assert "truth" in out and ((out["truth"] >= out["lower"]) & (out["truth"] <= out["upper"])).mean() > 0.8
     tt = np.linspace(0.0, 8.0, 81)
     np.savez(tmp / "signal.npz", t=tt, u=(0.1 * np.sin(tt))[:, None], x0=np.array([-3.0, 0.0]))
-    run_cli(["simulate", "--ckpt_path", str(tmp / "magnet.pt"), "--input", str(tmp / "signal.npz"), "--out",
+    run_cli(["simulate", "--ckpt_path", str(tmp / "magnet.ckpt"), "--input", str(tmp / "signal.npz"), "--out",
              str(tmp / "s.npz"), "--plot", "false", "--progress", "false", "--rtol", "1e-10", "--atol", "1e-12"])
     sim = np.load(tmp / "s.npz")
     u = RecordedInput(torch.as_tensor(tt), torch.as_tensor(0.1 * np.sin(tt))[:, None])
@@ -90,7 +91,7 @@ def test_rollout_and_simulate_integrate_an_identification(identified):
     (["--structure", "{n: 3, R: {diagonal: [0, 0, 1], learnable: true}}"], "structure.n: 3, but the states"),
     (["--structure", "{n: 2, J: [[0, 1], [-1, 0]], R: {diagonal: [0, 1], learnable: true}}"], "structure.G: the structure has m = 0"),
     (["--structure", "{n: 2, J: [[0, 1], [1, 0]]}"], "structure.J"),
-    (["--out", "x.ckpt"], "out: must end in .pt"),
+    (["--out", "x.pt"], "out: must end in .ckpt"),
     (["--data.source", "nonesuch"], "data.source"),
 ])
 def test_bad_identify_configs_give_one_line(args, message, tmp_path, monkeypatch, capsys):
@@ -105,11 +106,11 @@ def test_bad_identify_configs_give_one_line(args, message, tmp_path, monkeypatch
 def test_an_identification_without_sample_paths_says_so(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(tmp_path)
     run_cli(["identify", "--config", "magnet_identify", "--data.source_options", "{num_points: 101}",
-             "--options", "{hamiltonian_kernel: matern52, max_iter: 5}", "--out", "m.pt"])
+             "--options", "{hamiltonian_kernel: matern52, max_iter: 5}", "--out", "m.ckpt"])
     with pytest.raises(SystemExit) as info:
-        run_cli(["rollout", "--ckpt_path", "m.pt", "--x0", "[-3, 0]", "--t_end", "2", "--num_samples", "4", "--out", "r.npz"])
+        run_cli(["rollout", "--ckpt_path", "m.ckpt", "--x0", "[-3, 0]", "--t_end", "2", "--num_samples", "4", "--out", "r.npz"])
     err = capsys.readouterr().err
-    assert info.value.code == 2 and "num_samples: m.pt has a matern52 prior on H" in err and "Traceback" not in err, err
+    assert info.value.code == 2 and "num_samples: m.ckpt has a matern52 prior on H" in err and "Traceback" not in err, err
 
 
 def test_identify_a_users_own_file(tmp_path, monkeypatch):
@@ -117,18 +118,18 @@ def test_identify_a_users_own_file(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     write_trajectory_file(tmp_path / "pendulum.npz", pendulum_arrays())
     spec = "{n: 2, J: [[0, 1], [-1, 0]], R: {diagonal: [0, 1.0], learnable: [false, true]}, G: [[0], [1]]}"
-    run_cli(["identify", "--structure", spec, "--data.path", "pendulum.npz", "--out", "pendulum.pt"])
+    run_cli(["identify", "--structure", spec, "--data.path", "pendulum.npz", "--out", "pendulum.ckpt"])
     summary = json.loads((tmp_path / "pendulum.json").read_text())
     r, se = summary["entries"]["R[2,2]"]["value"], summary["entries"]["R[2,2]"]["standard_error"]
     assert abs(r - 0.3) < max(3 * se, 0.03) and summary["source"] == "pendulum.npz"
-    assert load_identification("pendulum.pt").estimate.num_trajectories == 2
+    assert load_identification("pendulum.ckpt").estimate.num_trajectories == 2
 
 
 def test_the_summary_keeps_the_entries_when_their_standard_errors_fail(identified, monkeypatch):
     from phs_torch.cli.identify import _lines, _report
     from phs_torch.training import Identification
 
-    ident = load_identification(identified[0] / "magnet.pt")
+    ident = load_identification(identified[0] / "magnet.ckpt")
     r = float(ident.structure.dissipation()[1, 1].detach())
 
     def fail(self):
@@ -148,11 +149,11 @@ def test_identify_uses_the_measured_derivatives_of_a_file(tmp_path, monkeypatch,
     arrays["dx"] = np.stack([p, -9.81 * np.sin(q) - 0.3 * p + u], 1)
     write_trajectory_file(tmp_path / "measured.npz", arrays)
     spec = "{n: 2, J: [[0, 1], [-1, 0]], R: {diagonal: [0, 1.0], learnable: [false, true]}, G: [[0], [1]]}"
-    run_cli(["identify", "--structure", spec, "--data.path", "measured.npz", "--out", "m.pt"])
+    run_cli(["identify", "--structure", spec, "--data.path", "measured.npz", "--out", "m.ckpt"])
     assert "using the measured derivatives dx (exact: no dx_var)" in capsys.readouterr().out
     r = json.loads((tmp_path / "m.json").read_text())["entries"]["R[2,2]"]["value"]
     assert r == pytest.approx(0.3, rel=0.01)
-    assert load_identification("m.pt").estimate.hyperparameters == [{}, {}]  # no time-GP
+    assert load_identification("m.ckpt").estimate.hyperparameters == [{}, {}]  # no time-GP
     run_cli(["identify", "--structure", spec, "--data.path", "measured.npz", "--data.derivatives", "estimate",
-             "--out", "e.pt"])
-    assert all(load_identification("e.pt").estimate.hyperparameters)  # the time-GP's
+             "--out", "e.ckpt"])
+    assert all(load_identification("e.ckpt").estimate.hyperparameters)  # the time-GP's

@@ -59,6 +59,7 @@ class CheckpointInfo:
     case: KnownCase | None
     units: SecondOrderUnits | None = None
     input_range: tuple[Tensor, Tensor] | None = None  # the training inputs' (low, high) per channel, model units
+    hamiltonian_kernel: str = "se"  # the GP prior's kernel of H (sample paths are drawn for the SE kernel only)
     training_data: dict[str, Any] | None = None  # the datamodule's path, source, source_options (a checkpoint's)
 
     def labels(self) -> list[str]:
@@ -119,7 +120,8 @@ def inspect_checkpoint(path: str) -> CheckpointInfo:
                        torch.as_tensor(recorded["high"], dtype=torch.float64))
     training_data = {key: data.get(key) for key in ("path", "source", "source_options")} if data else None
     return CheckpointInfo(str(path), structure.n, structure.m, issubclass(cls, ExactPHSLightningModule), case, units,
-                          input_range=input_range, training_data=training_data)
+                          input_range=input_range, training_data=training_data,
+                          hamiltonian_kernel=str(hparams.get("hamiltonian_kernel", "se")))
 
 
 #: how far (in half-widths of the training inputs' range, from its centre) an input may reach before it is flagged
@@ -155,10 +157,14 @@ def check_input_range(info: CheckpointInfo, u: Tensor, what: str, factor: float 
     return text
 
 
-def check_posterior(structure_posterior: str, info: CheckpointInfo) -> None:
-    """``--structure_posterior laplace`` needs an exact model (its marginal likelihood's Hessian)."""
+def check_posterior(structure_posterior: str, info: CheckpointInfo, num_samples: int = 0) -> None:
+    """``--structure_posterior laplace`` needs an exact model (its marginal likelihood's Hessian); ``--num_samples``
+    a prior on H whose sample paths the library draws (the SE kernel's)."""
     if structure_posterior == "laplace" and not info.exact:
         raise ConfigError("structure_posterior: 'laplace' needs an exact model's checkpoint; use none")
+    if num_samples and info.hamiltonian_kernel != "se":
+        raise ConfigError(f"num_samples: {info.path} has a {info.hamiltonian_kernel} prior on H, for which the library "
+                          "draws no sample paths; use --num_samples 0")
 
 
 def sample_options(structure_posterior: str, num_features: int | None) -> dict[str, Any]:

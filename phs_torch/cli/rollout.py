@@ -66,7 +66,7 @@ def _prepare(ckpt_path: str, x0: Any, t_end: float, dt: float, t_start: float, u
     points = check_grid(t_end, dt, t_start)
     info = inspect_checkpoint(ckpt_path)
     x0_t = check_states(x0, info.n)
-    check_posterior(structure_posterior, info)
+    check_posterior(structure_posterior, info, num_samples)
     u_t = None
     if u is not None:
         if info.m == 0:

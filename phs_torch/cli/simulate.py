@@ -140,7 +140,7 @@ def simulate_checkpoint(
         raise ConfigError(f"interpolation: must be one of {', '.join(INTERPOLATIONS)}; got {interpolation!r}")
     dev = check_device(device)
     info = inspect_checkpoint(ckpt_path)
-    check_posterior(structure_posterior, info)
+    check_posterior(structure_posterior, info, num_samples)
     arrays = read_input_file(input, info)
     if x0 is not None:
         start = check_states(x0, info.n)

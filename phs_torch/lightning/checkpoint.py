@@ -147,10 +147,13 @@ def load_phs_checkpoint(path: str | Path, map_location: Any = "cpu", **kwargs: A
     checkpoint = read_checkpoint(path, map_location)
     cls = checkpoint_class(checkpoint, path)
     check_hyperparameter_names(checkpoint, cls, path)
+    _check_state_values(checkpoint, path)
     try:
         module = cls.load_from_checkpoint(path, map_location=map_location, weights_only=True, **kwargs)
-    except ConfigError:
-        raise
+    except ConfigError as err:  # a hyperparameter or payload the module refuses: say which file
+        if str(err).startswith("ckpt_path:"):
+            raise
+        raise CheckpointError(f"ckpt_path: {path} is damaged: {err}") from None
     except argparse.ArgumentError as err:  # LightningCLI's instantiator parses the hyperparameters with jsonargparse
         raise CheckpointError(f"ckpt_path: {path} is damaged: {hyperparameter_parse_failure(err)}") from None
     except (RuntimeError, KeyError, ValueError, TypeError, AttributeError) as err:
@@ -158,4 +161,19 @@ def load_phs_checkpoint(path: str | Path, map_location: Any = "cpu", **kwargs: A
                               f"({load_failure_reason(err)})") from None
     module.double()  # Lightning may build modules in the default dtype: the library works in float64
     module.eval()
+    transform = getattr(module.model, "transform", None)
+    if transform is not None:
+        for key, value in transform.values().items():
+            value = torch.as_tensor(value)
+            if not bool(torch.isfinite(value).all()) or (key != "mu" and not bool((value > 0).all())):
+                raise CheckpointError(f"ckpt_path: {path} is damaged: its units transform's {key} must be "
+                                      f"{'finite' if key == 'mu' else 'finite and > 0'}; found {value.tolist()}")
     return module
+
+
+def _check_state_values(checkpoint: dict[str, Any], path: str | Path) -> None:
+    """Refuse a state dict entry with NaN/inf values (constraint bounds may be infinite)."""
+    for key, value in (checkpoint.get("state_dict") or {}).items():
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and not key.endswith("_bound") \
+                and not bool(torch.isfinite(value).all()):
+            raise CheckpointError(f"ckpt_path: {path} is damaged: its state_dict entry {key!r} has NaN/inf values")

@@ -248,7 +248,7 @@ class _PosteriorMeanDrift(nn.Module):
 
 
 class _FastVectorField(nn.Module):
-    """:math:`f(t, x) = \mathrm{drift}(x) + G u(t)` for a constant G formed once per simulation (the
+    r""":math:`f(t, x) = \mathrm{drift}(x) + G u(t)` for a constant G formed once per simulation (the
     :class:`~phs_torch.dynamics.PHSVectorField` of a constant structure, without forming G at every stage)."""
 
     def __init__(self, drift: nn.Module, G: Tensor | None, signal: _ShiftedSignal | None) -> None:
