@@ -9,7 +9,7 @@ docs/composition.md)::
 
     parts:
       - {name: motor, known: phs_torch.systems.motor_load:motor, ports: [voltage, shaft]}
-      - {name: load, identification: load.pt, ports: [drive]}       # or checkpoint: load.ckpt
+      - {name: load, checkpoint: load.ckpt, ports: [drive]}         # from phs-torch identify or fit
     connections:
       - {feedback: [motor.shaft, load.drive]}                       # gain: 1.0 (a gyrator's ratio)
       - {junction: [a.voltage, b.voltage], name: v}                 # or driver: part.port; signs: [1, -1]
