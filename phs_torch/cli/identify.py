@@ -26,7 +26,6 @@ import warnings
 from pathlib import Path
 from typing import Any, Literal
 
-import torch
 from jsonargparse import ActionConfigFile, ArgumentParser
 
 from ..errors import ConfigError

@@ -21,7 +21,7 @@ The ``phs-torch`` command is :mod:`phs_torch.cli`.
 """
 
 from .base import CHECKPOINT_KEY, PHSLightningModule
-from .callbacks import KnownSystemMetrics, known_system_metrics
+from .callbacks import KnownSystemMetrics, PredictionFileWriter, RandomStateCheckpoint, known_system_metrics
 from .checkpoint import (
     CheckpointError,
     check_hyperparameter_names,
@@ -30,16 +30,12 @@ from .checkpoint import (
     read_checkpoint,
     register_checkpoint_class,
 )
-from .datamodule import PHSDataModule, PHSPointDataset
-from .entries import LearnedEntry, learned_entries
+from .datamodule import EpochSeededSampler, PHSDataModule, PHSPointDataset
 from .exact import ExactPHSLightningModule
 from .identification import load_identification, save_identification
-from .predictions import PredictionFileWriter
 from .progress import EvaluationBar, TimeBar
-from .rng_state import RandomStateCheckpoint
 from .runs import RunCSVLogger, allocate_version, is_rank_zero_process, latest_checkpoint, run_directory, version_of
-from .sampler import EpochSeededSampler
-from .summary import FitSummary, FitSummaryWriter, fit_summary
+from .summary import FitSummary, FitSummaryWriter, LearnedEntry, fit_summary, learned_entries
 from .variational import VariationalPHSLightningModule
 
 __all__ = [

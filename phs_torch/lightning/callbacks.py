@@ -1,14 +1,34 @@
-"""Callbacks: evaluation against the known system the data were simulated from, at the end of training."""
+"""The library's Lightning callbacks.
+
+* :class:`KnownSystemMetrics`: evaluation against the known system the data were simulated from, at the end of
+  training.
+* :class:`RandomStateCheckpoint`: the random number generators' states in checkpoints, restored on resume.
+  Lightning's checkpoints hold the model, the optimizers, the schedulers, the loops' progress and the callbacks'
+  states, but not the random states of torch, numpy and Python: a resumed run would continue with the generators
+  as ``seed_everything`` left them at the start. The states are stored as tensors and plain lists, so that
+  ``torch.load(weights_only=True)`` reads them (Lightning's private ``_collect_rng_states`` keeps numpy's as an
+  ``ndarray``, which a ``weights_only`` load refuses; hence this small class).
+* :class:`PredictionFileWriter`: ``predictions.npz`` of ``trainer.predict`` (``phs-torch predict``) in the run
+  folder. Lightning returns the predictions to the caller and writes nothing, so on the command line they would be
+  lost; the writer (a ``BasePredictionWriter``) concatenates the batches of :meth:`PHSLightningModule.predict_step`:
+  ``x (N, n)``, ``dx_mean (N, n)``, ``dx_var (N, n)``, ``H_mean (N,)``, ``H_var (N,)`` (N: the points of
+  ``predict_dataloader``, the training trajectories in file order).
+"""
 
 from __future__ import annotations
 
 import json
 import math
+import random
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import lightning.pytorch as pl
+import numpy as np
 import torch
+from lightning.pytorch.callbacks import BasePredictionWriter
 from lightning.pytorch.utilities import rank_zero_only
 
 from ..dynamics import time_grid
@@ -17,7 +37,8 @@ from ..systems import KnownCase, get_case
 from .base import PHSLightningModule
 from .runs import run_directory
 
-__all__ = ["KnownSystemMetrics", "known_system_metrics"]
+__all__ = ["KnownSystemMetrics", "PredictionFileWriter", "RandomStateCheckpoint", "get_random_state", "known_system_metrics",
+           "set_random_state"]
 
 
 def known_system_metrics(module: PHSLightningModule, case: KnownCase, t_end: float | None = None) -> dict[str, float]:
@@ -143,3 +164,64 @@ class KnownSystemMetrics(pl.Callback):
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({"system": case.name, **metrics}, indent=2) + "\n")
         print(f"  metrics written to {path}", flush=True)
+
+
+# ------------------------------------------------------------------ random states in checkpoints
+def get_random_state() -> dict[str, Any]:
+    """The states of torch's CPU (and CUDA) generators, numpy's global generator and Python's ``random``."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    version, internal, gauss = random.getstate()
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                  "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+        "python": {"version": version, "internal": list(internal), "gauss": gauss},
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["torch.cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_random_state(state: dict[str, Any]) -> None:
+    """Set the generators to ``state`` (from :func:`get_random_state`)."""
+    torch.set_rng_state(state["torch"].cpu())
+    npy = state["numpy"]
+    np.random.set_state((npy["kind"], npy["keys"].numpy().astype(np.uint32), npy["pos"], npy["has_gauss"],
+                         npy["cached_gaussian"]))
+    py = state["python"]
+    random.setstate((py["version"], tuple(py["internal"]), py["gauss"]))
+    if "torch.cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([s.cpu() for s in state["torch.cuda"]])
+
+
+class RandomStateCheckpoint(pl.Callback):
+    """Saves the random states with every checkpoint and restores them when training resumes from one."""
+
+    def state_dict(self) -> dict[str, Any]:
+        return get_random_state()
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if state_dict:
+            set_random_state(state_dict)
+
+
+# ------------------------------------------------------------------ predictions.npz
+class PredictionFileWriter(BasePredictionWriter):
+    """Write the predictions of ``trainer.predict`` to ``<run folder>/predictions.npz`` (or ``path``)."""
+
+    def __init__(self, path: str | None = None) -> None:
+        super().__init__(write_interval="epoch")
+        self._path = path
+        self.path: Path | None = None
+
+    def write_on_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, predictions: Sequence[Any],
+                           batch_indices: Sequence[Any]) -> None:
+        batches = predictions[0] if predictions and isinstance(predictions[0], list) else predictions
+        batches = [b for b in batches if isinstance(b, dict)]
+        if not batches or not trainer.is_global_zero:
+            return
+        arrays = {key: torch.cat([b[key].detach().cpu() for b in batches]).numpy() for key in batches[0]}
+        path = Path(self._path) if self._path else run_directory(trainer) / "predictions.npz"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(path, **arrays)
+        self.path = path

@@ -6,14 +6,19 @@ any training), estimates the state derivatives with :func:`phs_torch.data.prepar
 validation sets. Loaders yield dicts of point tensors ``{"x": (B, n), "dx": (B, n),
 "dx_var": (B, n), "u": (B, m)}`` (``dx_var``: the regression noise, :attr:`PHSData.regression_noise`;
 ``u`` is ``(B, 0)`` without input); ``batch_size=None`` is one full batch in file order (what the
-exact model needs). Shuffled minibatches follow :class:`~phs_torch.lightning.sampler.EpochSeededSampler`:
+exact model needs). Shuffled minibatches follow :class:`EpochSeededSampler`:
 the order of every epoch is a function of ``shuffle_seed`` and the epoch number, so a run resumed from
-a checkpoint sees the batches the interrupted run would have seen.
+a checkpoint sees the batches the interrupted run would have seen. (``torch.utils.data.RandomSampler`` draws
+each epoch's permutation from torch's global random state, which a checkpoint does not hold; Lightning calls
+:meth:`EpochSeededSampler.set_epoch` before every epoch, also the first after a restore, and under DDP its
+``DistributedSamplerWrapper`` forwards the call and shards the shared permutation, so every rank and every
+resumed run agree.)
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
 from functools import partial
 from pathlib import Path
 from typing import Any, Literal
@@ -22,16 +27,15 @@ import lightning.pytorch as pl
 import numpy as np
 import torch
 from torch import Tensor
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from ..data import PHSData, is_noise_scale, prepare_data, standardized
 from ..derivatives import TIME_KERNELS, TimeKernel, estimate_derivatives, estimate_derivatives_windowed
 from ..errors import ConfigError
 from ..systems import MEASURED, KnownCase, get_case
 from ..trajectories import TrajectorySet, read_trajectory_file, trajectory_set
-from .sampler import EpochSeededSampler
 
-__all__ = ["PHSDataModule", "PHSPointDataset"]
+__all__ = ["EpochSeededSampler", "PHSDataModule", "PHSPointDataset"]
 
 ESTIMATORS = {"exact": estimate_derivatives, "windowed": estimate_derivatives_windowed}
 
@@ -320,3 +324,36 @@ class PHSDataModule(pl.LightningDataModule):
             f"{tr.source}: {len(tr.ids)} trajector{'y' if len(tr.ids) == 1 else 'ies'}, {tr.num_points} points, "
             f"n = {tr.n}, m = {tr.m}; training ids {self.train_ids}, validation ids {self.val_ids}"
         )
+
+
+class EpochSeededSampler(Sampler[int]):
+    """Indices ``0..size-1`` in the permutation of epoch ``epoch`` (``torch.randperm`` seeded with
+    ``seed + epoch``).
+
+    Args:
+        size: number of items.
+        seed: base seed of the permutations.
+    """
+
+    def __init__(self, size: int, seed: int = 0) -> None:
+        if isinstance(size, bool) or not isinstance(size, int) or size < 1:
+            raise ValueError(f"`size` must be a positive int; got {size!r}")
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise ValueError(f"`seed` must be an int; got {seed!r}")
+        self.size = size
+        self.seed = seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        """Select the permutation of ``epoch`` (Lightning calls this at the start of every epoch)."""
+        self.epoch = int(epoch)
+
+    def permutation(self) -> torch.Tensor:
+        """The current epoch's order ``(size,)``."""
+        return torch.randperm(self.size, generator=torch.Generator().manual_seed(self.seed + self.epoch))
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.permutation().tolist())
+
+    def __len__(self) -> int:
+        return self.size

@@ -1,11 +1,16 @@
 """The fit summary: what was learned, how well determined it is, how the optimisation ended.
 
 :func:`fit_summary` collects, for a trained :class:`PHSLightningModule`, the learned J/R/G entries
-with their standard errors (:mod:`phs_torch.lightning.entries`), the kernel scalars and the learned
+with their standard errors (:func:`learned_entries`), the kernel scalars and the learned
 noise, the final loss and the optimiser's counts, and warnings (an entry at its bound, L-BFGS stopped
 by its budget, a learned noise at its lower bound). :class:`FitSummary` renders it as a text table
 in the style of a statsmodels/scikit-learn summary and as JSON. The callback :class:`FitSummaryWriter`
 prints it at the end of ``fit`` and writes ``summary.txt`` and ``summary.json`` next to the logs.
+
+Entries are named as matrix entries with indices from 1, like the states x1, x2, ...: ``J[1,2]``, ``R[2,2]``,
+``G[2,1]``. Standard errors (exact model only) come from the Laplace approximation of the marginal likelihood
+over the raw parameters (a Gaussian over the unconstrained values, e.g. the softplus pre-image of a damping),
+carried to the entries by the delta method (:func:`phs_torch.training.entry_standard_errors`).
 """
 
 from __future__ import annotations
@@ -17,17 +22,70 @@ from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
+import torch
 from lightning.pytorch.utilities import rank_zero_only
+from torch import nn
 
 from ..likelihoods import learned_noise_covar
+from ..models import ExactPHSModel
+from ..structure import PHSStructure, named_entries
+from ..training import AT_BOUND_RTOL, entry_standard_errors
 from .base import PHSLightningModule
-from .entries import LearnedEntry, learned_entries
 from .runs import run_directory
 
-__all__ = ["FitSummary", "FitSummaryWriter", "fit_summary"]
+__all__ = ["AT_BOUND_TOLERANCE", "FitSummary", "FitSummaryWriter", "LearnedEntry", "fit_summary", "learned_entries"]
 
 _WIDTH = 78
 _Z95 = 1.959963984540054  # the 97.5 % quantile of the standard normal
+
+
+#: a learned entry with a lower bound (a damping, bound 0) closer to it than this is reported at its bound
+#: (the tolerance of the training layer's bound warnings)
+AT_BOUND_TOLERANCE = AT_BOUND_RTOL
+
+
+@dataclass(frozen=True)
+class LearnedEntry:
+    """One learned entry: ``name`` (e.g. ``"R[2,2]"``), ``value``, ``std_error`` (None where no
+    Laplace approximation is available) and ``lower_bound`` (0 for a damping, None if unbounded)."""
+
+    name: str
+    value: float
+    std_error: float | None
+    lower_bound: float | None
+
+    @property
+    def at_bound(self) -> bool:
+        return self.lower_bound is not None and self.value - self.lower_bound < AT_BOUND_TOLERANCE
+
+
+def learned_entries(model: nn.Module) -> tuple[list[LearnedEntry], list[str], list[str]]:
+    """The learned entries of ``model.structure``, warnings (entries at a bound, a Laplace approximation
+    that failed) and notes (standard errors not defined for the model, state-dependent parts not listed)."""
+    structure: PHSStructure = getattr(model, "data_structure", model.structure)  # (the user's, in the data's units)
+    warnings: list[str] = []
+    notes: list[str] = []
+    with torch.enable_grad():
+        found, skipped, _ = named_entries(structure)
+        notes.extend(skipped)
+        errors: list[float | None] = [None] * len(found)
+        if found and isinstance(model, ExactPHSModel) and structure.is_constant:
+            try:
+                se = entry_standard_errors(model)
+            except ValueError as err:
+                warnings.append(f"no standard errors: {err}")
+            else:
+                errors = [se[name][1] for name, _, _ in found]
+        elif found and not isinstance(model, ExactPHSModel):
+            notes.append("standard errors need the exact model's marginal likelihood (Laplace approximation); "
+                         f"not available for {type(model).__name__}")
+    entries = [LearnedEntry(name, float(v.detach()), se, bound) for (name, v, bound), se in zip(found, errors)]
+    for k, e in enumerate(entries):
+        if e.at_bound:  # a maximum on the boundary has no Gaussian approximation: no standard error
+            entries[k] = LearnedEntry(e.name, e.value, None, e.lower_bound)
+            warnings.append(f"{e.name} = {e.value:.3g} is at its lower bound {e.lower_bound:g}: the data do not identify "
+                            "it (no dissipation seen there, or too little excitation); no standard error")
+    return entries, warnings, notes
 
 
 @dataclass
