@@ -118,30 +118,41 @@ def block_innovations(band: Tensor, position: Tensor, scale: Tensor | float = 1.
                       rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
     r"""The filter :math:`W_{t,d}` ``(B, w + 1, n, n)`` and :math:`\log|D_t|` ``(B,)`` (module doc) of the noise
     ``scale * band + white * I`` at ``rows (B,)`` (default all N rows of ``band (N, w + 1, n, n)``; ``position (N,)``
-    is each row's index in its trajectory), differentiable in ``scale`` and ``white``."""
+    is each row's index in its trajectory), differentiable in ``scale`` and ``white``.
+
+    The band is data: its blocks are gathered without a graph, and the conditional covariances are formed from them
+    linearly in ``scale`` and ``white`` (so the backward pass runs through the per-row factorisations only)."""
     N, L, n, _ = band.shape
     rows = torch.arange(N, device=band.device) if rows is None else rows
-    N = rows.shape[0]
-    # the rows read: ``rows`` and their predecessors (the lag-0 blocks get the white part)
-    lag = torch.arange(L, device=band.device)
-    read = torch.unique((rows[:, None] - lag).clamp_min(0))
-    local = torch.full((band.shape[0],), -1, dtype=torch.long, device=band.device)
-    local[read] = torch.arange(read.shape[0], device=band.device)
-    noise = scale * band[read]
-    noise = torch.cat([(noise[:, 0] + white * torch.eye(n, dtype=band.dtype, device=band.device))[:, None], noise[:, 1:]], 1)
-    sub_rows, sub_pos = local[rows], position[read]
-    D = noise[sub_rows, 0]
+    B = rows.shape[0]
+    eye = torch.eye(n, dtype=band.dtype, device=band.device)
+    with torch.no_grad():
+        D0 = band[rows, 0]
+        if L > 1:
+            # the rows read: ``rows`` and their predecessors
+            lag = torch.arange(L, device=band.device)
+            read = torch.unique((rows[:, None] - lag).clamp_min(0))
+            local = torch.full((N,), -1, dtype=torch.long, device=band.device)
+            local[read] = torch.arange(read.shape[0], device=band.device)
+            sub_pos = _local_positions(position[read], read)
+            past0, cross0 = past_blocks(band[read], sub_pos, local[rows])
+            # which predecessors lie in the row's trajectory (their diagonal blocks get the white part; the others
+            # are identity blocks, neither scaled nor whitened)
+            inside = (sub_pos[local[rows]][:, None] >= lag[1:]).to(band.dtype).repeat_interleave(n, 1)  # (B, w n)
+            past0 = past0 - torch.diag_embed(1 - inside)
+    D = scale * D0 + white * eye
     if L == 1:
         LD = torch.linalg.cholesky(D)
-        W0 = torch.linalg.solve_triangular(LD, torch.eye(n, dtype=band.dtype, device=band.device).expand(N, n, n), upper=False)
+        W0 = torch.linalg.solve_triangular(LD, eye.expand(B, n, n), upper=False)
         return W0[:, None], 2 * LD.diagonal(dim1=-2, dim2=-1).log().sum(-1)
-    past, cross = past_blocks(noise, _local_positions(sub_pos, read), sub_rows)
+    past = scale * past0 + torch.diag_embed(white * inside + (1 - inside))
+    cross = scale * cross0
     Lp = _cholesky(past)
-    B = torch.cholesky_solve(cross.transpose(-1, -2), Lp).transpose(-1, -2)  # (N, n, w n)
-    D = D - B @ cross.transpose(-1, -2)
+    Bt = torch.cholesky_solve(cross.transpose(-1, -2), Lp).transpose(-1, -2)  # (B, n, w n)
+    D = D - Bt @ cross.transpose(-1, -2)
     LD = _cholesky(0.5 * (D + D.transpose(-1, -2)))
-    W0 = torch.linalg.solve_triangular(LD, torch.eye(n, dtype=band.dtype, device=band.device).expand(N, n, n), upper=False)
-    Wd = -(W0 @ B).reshape(N, n, L - 1, n).permute(0, 2, 1, 3)  # (N, w, n, n)
+    W0 = torch.linalg.solve_triangular(LD, eye.expand(B, n, n), upper=False)
+    Wd = -(W0 @ Bt).reshape(B, n, L - 1, n).permute(0, 2, 1, 3)  # (B, w, n, n)
     return torch.cat([W0[:, None], Wd], 1), 2 * LD.diagonal(dim1=-2, dim2=-1).log().sum(-1)
 
 
