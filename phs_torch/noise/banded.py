@@ -103,12 +103,17 @@ def past_blocks(band: Tensor, position: Tensor, rows: Tensor | None = None) -> t
     lags = torch.arange(1, w + 1, device=band.device)
     a, b = lags[:, None], lags[None, :]
     later, lag = torch.minimum(a, b), (a - b).abs()  # cov(r_{t-a}, r_{t-b}) = S_{t - min(a, b), |a - b|} (a <= b)
-    blocks = band[(rows[:, None, None] - later).clamp_min(0), lag.expand(B, w, w)]  # (B, w, w, n, n)
-    blocks = torch.where((a > b)[..., None, None], blocks.transpose(-1, -2), blocks)
-    inside = (pos[:, None, None] >= torch.maximum(a, b)).to(band.dtype)[..., None, None]
+    # one gather of every entry, in the layout of the result: from the band, its transposed blocks
+    # (cov(r_{t-a}, r_{t-b}) = S^T for a > b), an identity block (a predecessor outside t's trajectory, a == b) and
+    # a zero block (outside, a != b)
     eye = torch.eye(n, dtype=band.dtype, device=band.device)
-    blocks = blocks * inside + (1 - inside) * (a == b).to(band.dtype)[..., None, None] * eye
-    past = blocks.permute(0, 1, 3, 2, 4).reshape(B, w * n, w * n)
+    entries = torch.cat([band.reshape(-1), band.transpose(-1, -2).reshape(-1), eye.reshape(-1), eye.new_zeros(n * n)])
+    inside = pos[:, None, None] >= torch.maximum(a, b)  # (B, w, w)
+    block = torch.where(inside, ((a > b) * N + (rows[:, None, None] - later).clamp_min(0)) * L + lag,
+                        2 * N * L + (a != b).long())
+    within = torch.arange(n, device=band.device)
+    index = block[:, :, None, :, None] * (n * n) + within[:, None, None] * n + within  # (B, w, n, w, n)
+    past = entries[index.reshape(B, w * n, w * n)]
     valid = (pos[:, None] >= lags).to(band.dtype)[..., None, None]  # (B, w, 1, 1)
     cross = (band[rows, 1:] * valid).permute(0, 2, 1, 3).reshape(B, n, w * n)
     return past, cross
@@ -121,7 +126,7 @@ def block_innovations(band: Tensor, position: Tensor, scale: Tensor | float = 1.
     is each row's index in its trajectory), differentiable in ``scale`` and ``white``.
 
     The band is data: its blocks are gathered without a graph, and the conditional covariances are formed from them
-    linearly in ``scale`` and ``white`` (so the backward pass runs through the per-row factorisations only)."""
+    linearly in ``scale`` and ``white``, so the backward pass runs through the per-row factorisations only."""
     N, L, n, _ = band.shape
     rows = torch.arange(N, device=band.device) if rows is None else rows
     B = rows.shape[0]
@@ -140,20 +145,24 @@ def block_innovations(band: Tensor, position: Tensor, scale: Tensor | float = 1.
             # are identity blocks, neither scaled nor whitened)
             inside = (sub_pos[local[rows]][:, None] >= lag[1:]).to(band.dtype).repeat_interleave(n, 1)  # (B, w n)
             past0 = past0 - torch.diag_embed(1 - inside)
-    D = scale * D0 + white * eye
-    if L == 1:
-        LD = torch.linalg.cholesky(D)
+
+    def conditional(scale: Tensor | float, white: Tensor | float) -> tuple[Tensor, Tensor]:
+        D = scale * D0 + white * eye
+        if L == 1:
+            LD = torch.linalg.cholesky(D)
+            W0 = torch.linalg.solve_triangular(LD, eye.expand(B, n, n), upper=False)
+            return W0[:, None], 2 * LD.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+        past = scale * past0 + torch.diag_embed(white * inside + (1 - inside))
+        cross = scale * cross0
+        Lp = _cholesky(past)
+        Bt = torch.cholesky_solve(cross.transpose(-1, -2), Lp).transpose(-1, -2)  # (B, n, w n)
+        D = D - Bt @ cross.transpose(-1, -2)
+        LD = _cholesky(0.5 * (D + D.transpose(-1, -2)))
         W0 = torch.linalg.solve_triangular(LD, eye.expand(B, n, n), upper=False)
-        return W0[:, None], 2 * LD.diagonal(dim1=-2, dim2=-1).log().sum(-1)
-    past = scale * past0 + torch.diag_embed(white * inside + (1 - inside))
-    cross = scale * cross0
-    Lp = _cholesky(past)
-    Bt = torch.cholesky_solve(cross.transpose(-1, -2), Lp).transpose(-1, -2)  # (B, n, w n)
-    D = D - Bt @ cross.transpose(-1, -2)
-    LD = _cholesky(0.5 * (D + D.transpose(-1, -2)))
-    W0 = torch.linalg.solve_triangular(LD, eye.expand(B, n, n), upper=False)
-    Wd = -(W0 @ Bt).reshape(B, n, L - 1, n).permute(0, 2, 1, 3)  # (B, w, n, n)
-    return torch.cat([W0[:, None], Wd], 1), 2 * LD.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+        Wd = -(W0 @ Bt).reshape(B, n, L - 1, n).permute(0, 2, 1, 3)  # (B, w, n, n)
+        return torch.cat([W0[:, None], Wd], 1), 2 * LD.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+
+    return conditional(scale, white)  # type: ignore[arg-type]
 
 
 class BandedNoise(torch.nn.Module):
