@@ -127,6 +127,29 @@ def test_whitened_rows_do_not_depend_on_the_rows_beside_them(two_trajectories):
                 torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("contiguous", [True, False])
+def test_the_lagged_filter_product_and_its_gradients_equal_the_stacked_product(contiguous):
+    """The whitened rows' filter product (lag by lag, its own backward pass) against the plain batched product of
+    each row's filter with its stacked predecessors, and autograd's gradients of it."""
+    from phs_torch.training.whitened import _BandedProduct
+
+    gen = torch.Generator().manual_seed(3)
+    B, w, n, c = 9, 3, 2, 5
+    start = torch.arange(B) if contiguous else torch.tensor([0, 1, 2, 5, 6, 9, 10, 11, 14])
+    S = int(start[-1]) + w + 1
+    F = torch.randn(B, n, (w + 1) * n, generator=gen, dtype=torch.float64, requires_grad=True)
+    R = torch.randn(S, n, c, generator=gen, dtype=torch.float64, requires_grad=True)
+    stacks = torch.stack([R[s:s + w + 1].reshape((w + 1) * n, c) for s in start.tolist()])  # (B, (w + 1) n, c)
+    expected = F @ stacks
+    out = _BandedProduct.apply(F, R, None if contiguous else start)
+    assert torch.allclose(out, expected, rtol=0, atol=1e-13)
+    probe = torch.randn(B, n, c, generator=gen, dtype=torch.float64)
+    grads = torch.autograd.grad((out * probe).sum(), (F, R))
+    expected_grads = torch.autograd.grad((expected * probe).sum(), (F, R))
+    for got, want in zip(grads, expected_grads):
+        assert torch.allclose(got, want, rtol=0, atol=1e-13)
+
+
 def test_windowed_joint_posterior_approaches_the_dense_one():
     """Windows overlapping by 2w of several lengthscales: the band equals the dense posterior's lags closely."""
     gen = torch.Generator().manual_seed(1)

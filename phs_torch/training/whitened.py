@@ -131,29 +131,70 @@ def banded_rows(model: VariationalPHSModel, L: Tensor, x: Tensor, y: Tensor, ban
     read = torch.arange(first - w + pad, first + span, device=x.device)
     xr, yr = _padded(x[read], pad), _padded(y[read], pad)  # (span + w, n): row b + w is row first + b
     offset = rows - first  # (B,) each row's place in the span
-    chosen = slice(None) if span == B else offset  # contiguous rows: the stacks as views, without a copy
-    # each row's filter as one (n, (w + 1) n) matrix against its stacked predecessors [r_t, r_{t-1}, ..., r_{t-w}]
-    # (one product per row, not one per lag): the stacks are overlapping, strided views of the rows read, flipped
-    # to oldest first
+    # each row's filter as one (n, (w + 1) n) matrix against its stacked predecessors [r_{t-w}, ..., r_t] (oldest
+    # first), applied lag by lag to the rows read (_BandedProduct: no stacked copy, and a backward pass that adds
+    # into one gradient)
     Wt = W.flip(1).permute(0, 2, 1, 3).reshape(B, n, P)  # [W_{t,w} ... W_{t,0}]
     AT = torch.linalg.solve_triangular(L, kernel.hamiltonian_cross_covariance(Z, xr), upper=False)  # (M, (span + w) n)
-    AT = AT.T.contiguous()  # ((span + w) n, M): row-major, so that each stack is a contiguous (P, M) block
-    stacks = AT.as_strided((span, P, M), (n * M, M, 1))[chosen]  # (B, P, M)
-    At = (Wt @ stacks).permute(2, 0, 1)  # (M, B, n)
-    yt = (Wt @ yr.reshape(-1).as_strided((span, P), (n, 1))[chosen].unsqueeze(-1)).squeeze(-1)
+    start = offset if span != B else None
+    At = _BandedProduct.apply(Wt, AT.T.reshape(-1, n, M), start).permute(2, 0, 1)  # (M, B, n)
+    yt = _BandedProduct.apply(Wt, yr.unsqueeze(-1), start).squeeze(-1)  # (B, n)
     # the trace of W_t K_t W_t^T with K_t the prior covariance of the stacked predecessors: its block (a, b)
-    # (oldest first) is K(x_{t-w+a}, x_{t-w+b}) = G_{b-a}[t-w+b] for a <= b (its transpose else),
-    # G_g[r] = K(x_r, x_{r-g}) at the rows read, in one batched kernel call
+    # (oldest first) is K(x_{t-w+a}, x_{t-w+b}) = G_{a-b}[t-w+a] for a > b and G_{b-a}[t-w+b]^T else, with
+    # G_g[r] = K(x_r, x_{r-g}) at the rows read (one batched kernel call); K_t is one gather of entries of G and
+    # its transposed blocks, in K_t's layout
     lag = torch.arange(w + 1, device=x.device)
     U = xr.shape[0]
     G = kernel.paired_blocks(xr.repeat(w + 1, 1), xr[(torch.arange(U, device=x.device) - lag[:, None]).clamp_min(0).reshape(-1)])
-    G = G.view(w + 1, U, n, n)
+    entries = torch.cat([G.reshape(-1), G.transpose(-1, -2).reshape(-1)])  # G (w + 1, U, n, n), then its transposes
     a, b = lag[:, None], lag[None, :]
-    Kt = G[(b - a).abs(), offset[:, None, None] + torch.maximum(a, b)]  # (B, w + 1, w + 1, n, n)
-    Kt = torch.where((a > b)[..., None, None], Kt, Kt.transpose(-1, -2)).permute(0, 1, 3, 2, 4).reshape(B, P, P)
+    block = ((a <= b).long() * (w + 1) + (a - b).abs()) * U + offset[:, None, None] + torch.maximum(a, b)  # (B, w+1, w+1)
+    within = torch.arange(n, device=x.device)
+    index = block[:, :, None, :, None] * (n * n) + within[:, None, None] * n + within  # (B, w + 1, n, w + 1, n)
+    Kt = entries.index_select(0, index.reshape(-1)).view(B, P, P)
     # K_ff with the strategy's jitter, as predictions add it
     prior = ((Wt @ Kt) * Wt).sum((-1, -2)) + model.variational_strategy.jitter_val * Wt.square().sum((-1, -2))
     return BandedRows(At, yt, prior, logdet)
+
+
+class _BandedProduct(torch.autograd.Function):
+    r"""``out[b] = sum_k F[b, :, k] R[s_b + k]`` ``(B, n, c)`` for filters ``F (B, n, (w + 1) n)`` (viewed ``(B, n, w + 1,
+    n)``, block k for the k-th of the w + 1 stacked rows, oldest first) and rows ``R (S, n, c)`` read from ``s_b``
+    (``start (B,)``; None: ``s_b = b``, contiguous rows), lag by lag. (Written here: autograd's backward of the
+    equivalent product with an overlapping strided view of R materialises every stack and scatters it back.)"""
+
+    @staticmethod
+    def forward(ctx, F: Tensor, R: Tensor, start: Tensor | None) -> Tensor:  # type: ignore[override]
+        B, n = F.shape[:2]
+        L = F.shape[2] // n
+        F4 = F.view(B, n, L, n)
+        out = R.new_zeros(B, n, R.shape[-1])
+        for k in range(L):
+            out.baddbmm_(F4[:, :, k], R[k:k + B] if start is None else R[start + k])
+        ctx.save_for_backward(F, R)
+        ctx.start = start
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None]:  # type: ignore[override]
+        F, R = ctx.saved_tensors
+        start = ctx.start
+        B, n = F.shape[:2]
+        L = F.shape[2] // n
+        F4 = F.view(B, n, L, n)
+        grad_F = torch.empty(B, n, L, n, dtype=F.dtype, device=F.device) if ctx.needs_input_grad[0] else None
+        grad_R = torch.zeros_like(R) if ctx.needs_input_grad[1] else None
+        for k in range(L):
+            rows = R[k:k + B] if start is None else R[start + k]
+            if grad_F is not None:
+                grad_F[:, :, k] = torch.bmm(grad, rows.transpose(1, 2))
+            if grad_R is not None:
+                if start is None:
+                    grad_R[k:k + B].baddbmm_(F4[:, :, k].transpose(1, 2), grad)
+                else:
+                    grad_R.index_add_(0, start + k, torch.bmm(F4[:, :, k].transpose(1, 2), grad))
+        return None if grad_F is None else grad_F.view(B, n, L * n), grad_R, None
 
 
 def banded_statistics(model: VariationalPHSModel, x: Tensor, y: Tensor, band: Tensor, position: Tensor,
