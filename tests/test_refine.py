@@ -25,7 +25,6 @@ from phs_torch.training.collapsed import collapsed_bound
 from phs_torch.dynamics import PHSVectorField
 from phs_torch.training.refine import (
     _ExplicitVariational,
-    _FastVectorField,
     _TabulatedSignal,
     _PosteriorMeanDrift,
     _equation_statistics,
@@ -108,15 +107,16 @@ def test_fast_field_equals_the_models_field(fitted):
         assert torch.allclose(drift(x), model._model_drift(x), atol=1e-12 * max(scale, 1.0))
 
 
-def test_fast_vector_field_equals_the_librarys_field_on_and_off_the_stage_grid(duffing, fitted):
-    """The fast field (J - R and G formed once, the input tabulated at the 3/8-rule stage times) against
-    PHSVectorField with the model's own drift and the spline input, at stage times and between them."""
+def test_the_tabulated_input_in_the_librarys_field_equals_the_spline_input_on_and_off_the_stage_grid(duffing, fitted):
+    """The refinement's field (the closed-form drift, the input tabulated at the 3/8-rule stage times, in the
+    library's PHSVectorField) against PHSVectorField with the model's own drift and the spline input, at stage times
+    and between them."""
     model = copy.deepcopy(fitted).eval()
     windows = shooting_windows(duffing, 10, stride=5)
     start = windows.start_time[torch.tensor([1, 4, 9])]
     step = float(windows.grid[1]) / 2
-    fast = _FastVectorField(_PosteriorMeanDrift(model, model._pseudo_weights()), model.structure.G.matrix(),
-                            _TabulatedSignal(windows.signal, start, step, float(windows.grid[-1])))
+    fast = PHSVectorField(_PosteriorMeanDrift(model, model._pseudo_weights()), model.structure,
+                          _TabulatedSignal(windows.signal, start, step, float(windows.grid[-1])))
     library = PHSVectorField(lambda x: model._model_drift(x), model.structure,
                              lambda s: windows.signal(start + s))
     x = torch.randn(3, 2, generator=torch.Generator().manual_seed(5), dtype=D64)
@@ -126,6 +126,8 @@ def test_fast_vector_field_equals_the_librarys_field_on_and_off_the_stage_grid(d
         for s in (0.0, step / 3, 2 * step / 3, 7 * step, 0.37 * step, float(windows.grid[-1])):
             s = torch.tensor(s, dtype=D64)
             torch.testing.assert_close(fast(s, x) - drift, library(s, x) - model._model_drift(x), rtol=1e-12, atol=1e-12)
+            G = model.structure.G.matrix()
+            torch.testing.assert_close(fast(s, x) - drift, windows.signal(start + s) @ G.T, rtol=1e-12, atol=1e-12)
 
 
 def test_fitted_start_states_recover_the_true_starts_of_the_models_own_windows(duffing, fitted):

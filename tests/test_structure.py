@@ -144,3 +144,18 @@ def test_structure_moves_with_to():
     s32 = s.to(torch.float32)
     assert s32.interconnection().dtype == torch.float32
     assert s32.G.value.dtype == torch.float32
+
+
+def test_a_constant_input_term_equals_g_of_x_times_u_for_every_broadcast():
+    """G u for a constant G (formed once, u G^T) against G(x) @ u, for u per state, one u for all states, and a
+    learnable G (its gradient reaches the entries)."""
+    G = InputMatrix([[0.0, 1.0], [1.0, 0.0], [0.5, -2.0]], 3, learnable=True)
+    s = PHSStructure(3, J=SkewSymmetricMatrix(3, [1.0, 0.0, 0.5]), G=G)
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(4, 3, generator=gen, dtype=DT)
+    for u in (torch.randn(4, 2, generator=gen, dtype=DT), torch.randn(2, generator=gen, dtype=DT)):
+        expected = (G(x) @ u.expand(4, 2).unsqueeze(-1)).squeeze(-1)
+        torch.testing.assert_close(s.input_term(x, u), expected, rtol=1e-15, atol=1e-15)
+        assert s.input_term(x, u).shape == x.shape
+    s.input_term(x, torch.ones(4, 2, dtype=DT)).sum().backward()
+    assert G.entries.raw_learned.grad is not None and bool(G.entries.raw_learned.grad.abs().sum() > 0)

@@ -129,6 +129,8 @@ class PHSStructure(gpytorch.Module):
             u = u.reshape(1)
         if u.shape[-1] != self.m:
             raise ValueError(f"input `u` must have {self.m} entries in its last axis (m); got shape {tuple(u.shape)}")
+        if self.G.is_constant:  # (u G^T: G formed once, not expanded to every state)
+            return torch.broadcast_to(u @ self.G.matrix().to(x.dtype).T, torch.broadcast_shapes(x.shape, (*u.shape[:-1], self.n)))
         return (self.G(x) @ u.unsqueeze(-1)).squeeze(-1)
 
     def drift_targets(self, x: Tensor, dx: Tensor, u: Tensor | None) -> Tensor:

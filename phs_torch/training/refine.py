@@ -247,38 +247,24 @@ class _PosteriorMeanDrift(nn.Module):
         return out if model.hamiltonian_mean is None else out + model.mean_drift(x)
 
 
-class _FastVectorField(nn.Module):
-    r""":math:`f(t, x) = \mathrm{drift}(x) + G u(t)` for a constant G formed once per simulation (the
-    :class:`~phs_torch.dynamics.PHSVectorField` of a constant structure, without forming G at every stage)."""
-
-    def __init__(self, drift: nn.Module, G: Tensor | None, signal: _ShiftedSignal | None) -> None:
-        super().__init__()
-        self.drift, self.G, self.signal = drift, G, signal
-
-    def forward(self, t: Tensor, x: Tensor) -> Tensor:
-        dx = self.drift(x)
-        return dx if self.signal is None else dx + self.signal(t) @ self.G.T
-
-
 def simulate_windows(model: PHSModel, windows: ShootingWindows, index: Tensor, weights: Tensor, *,
                      substeps: int = 2, start_state: Tensor | None = None) -> Tensor:
     """Simulations ``(L, B, n)`` of the windows ``index (B,)`` from their start states (or ``start_state (B, n)``,
     e.g. :func:`fitted_start_states`), in ONE fixed-step RK4
     torchdiffeq call (``substeps`` steps per sample interval) of the model's posterior-mean field with
     pseudo-weights ``weights`` (differentiable in them and in the model's parameters). A variational model with a
-    constant structure and a radial kernel runs the fast field (J - R and G formed once, the input tabulated at
-    the solver's stage times); other models the library's :class:`~phs_torch.dynamics.PHSVectorField`."""
+    constant structure and a radial kernel runs the closed-form drift (J - R formed once) with the input tabulated
+    at the solver's stage times, in the library's :class:`~phs_torch.dynamics.PHSVectorField`."""
     start = windows.start_time[index]
     step = float(windows.grid[1] - windows.grid[0]) / substeps
     drift = _PosteriorMeanDrift(model, weights)
     G = model.structure.G
-    if drift.fast and (G is None or G.is_constant):
-        signal = None if windows.signal is None else _TabulatedSignal(windows.signal, start, step,
-                                                                     float(windows.grid[-1]))
-        field = _FastVectorField(drift, None if G is None else G.matrix(), signal)
-    else:
-        signal = None if windows.signal is None else _ShiftedSignal(windows.signal, start)
-        field = PHSVectorField(drift, model.structure, signal)
+    signal = None
+    if windows.signal is not None:
+        tabulated = drift.fast and (G is None or G.is_constant)
+        signal = (_TabulatedSignal(windows.signal, start, step, float(windows.grid[-1])) if tabulated
+                  else _ShiftedSignal(windows.signal, start))
+    field = PHSVectorField(drift, model.structure, signal)
     x0 = windows.start_state[index] if start_state is None else start_state
     return rollout(field, x0, windows.grid, method="rk4", options={"step_size": step}, n=model.n)
 
