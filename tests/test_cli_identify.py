@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 import torch
 
+from phs_torch.cli.integration import inspect_checkpoint
+from phs_torch.cli.overlay import read_overlay
 from phs_torch.dynamics import RecordedInput
 from phs_torch.lightning import load_identification
 from phs_torch.trajectories import write_trajectory_file
@@ -68,6 +70,9 @@ def test_rollout_and_simulate_integrate_an_identification(identified):
     # trajectory by more than 1e-3)
     assert np.allclose(out["mean"], mean.numpy(), rtol=0, atol=1e-6) and out["samples"].shape == (61, 40, 2)
     assert "truth" in out and ((out["truth"] >= out["lower"]) & (out["truth"] <= out["upper"])).mean() > 0.8
+    # the checkpoint records its data's origin: --overlay training reads the config's data set again
+    t_train, x_train = read_overlay("training", 0, inspect_checkpoint(str(tmp / "magnet.ckpt")))
+    assert torch.equal(torch.as_tensor(x_train), ident.estimate.x) and len(t_train) == 501
     tt = np.linspace(0.0, 8.0, 81)
     np.savez(tmp / "signal.npz", t=tt, u=(0.1 * np.sin(tt))[:, None], x0=np.array([-3.0, 0.0]))
     run_cli(["simulate", "--ckpt_path", str(tmp / "magnet.ckpt"), "--input", str(tmp / "signal.npz"), "--out",
