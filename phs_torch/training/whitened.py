@@ -160,19 +160,22 @@ def banded_rows(model: VariationalPHSModel, L: Tensor, x: Tensor, y: Tensor, ban
 class _BandedProduct(torch.autograd.Function):
     r"""``out[b] = sum_k F[b, :, k] R[s_b + k]`` ``(B, n, c)`` for filters ``F (B, n, (w + 1) n)`` (viewed ``(B, n, w + 1,
     n)``, block k for the k-th of the w + 1 stacked rows, oldest first) and rows ``R (S, n, c)`` read from ``s_b``
-    (``start (B,)``; None: ``s_b = b``, contiguous rows), lag by lag. (Written here: autograd's backward of the
-    equivalent product with an overlapping strided view of R materialises every stack and scatters it back.)"""
+    (``start (B,)``; None: ``s_b = b``, contiguous rows: one product with the stacks as an overlapping strided view
+    of R). (Written here: autograd's backward of that product materialises every stack and scatters it back; this
+    one adds each stack's gradient into one buffer, lag by lag.)"""
 
     @staticmethod
     def forward(ctx, F: Tensor, R: Tensor, start: Tensor | None) -> Tensor:  # type: ignore[override]
         B, n = F.shape[:2]
         L = F.shape[2] // n
+        ctx.save_for_backward(F, R)
+        ctx.start = start
+        if start is None:  # contiguous rows: one product with the overlapping stacks, read in place
+            return torch.bmm(F, _stacks(R, B, L))
         F4 = F.view(B, n, L, n)
         out = R.new_zeros(B, n, R.shape[-1])
         for k in range(L):
-            out.baddbmm_(F4[:, :, k], R[k:k + B] if start is None else R[start + k])
-        ctx.save_for_backward(F, R)
-        ctx.start = start
+            out.baddbmm_(F4[:, :, k], R[start + k])
         return out
 
     @staticmethod
@@ -183,18 +186,29 @@ class _BandedProduct(torch.autograd.Function):
         B, n = F.shape[:2]
         L = F.shape[2] // n
         F4 = F.view(B, n, L, n)
-        grad_F = torch.empty(B, n, L, n, dtype=F.dtype, device=F.device) if ctx.needs_input_grad[0] else None
-        grad_R = torch.zeros_like(R) if ctx.needs_input_grad[1] else None
-        for k in range(L):
-            rows = R[k:k + B] if start is None else R[start + k]
-            if grad_F is not None:
-                grad_F[:, :, k] = torch.bmm(grad, rows.transpose(1, 2))
-            if grad_R is not None:
+        grad_F = None
+        if ctx.needs_input_grad[0] and start is None:
+            grad_F = torch.bmm(grad, _stacks(R, B, L).transpose(1, 2))
+        elif ctx.needs_input_grad[0]:
+            grad_F = torch.empty(B, n, L, n, dtype=F.dtype, device=F.device)
+            for k in range(L):
+                grad_F[:, :, k] = torch.bmm(grad, R[start + k].transpose(1, 2))
+            grad_F = grad_F.view(B, n, L * n)
+        grad_R = None
+        if ctx.needs_input_grad[1]:  # each stack's gradient added into its rows: one buffer, lag by lag
+            grad_R = torch.zeros_like(R)
+            for k in range(L):
                 if start is None:
                     grad_R[k:k + B].baddbmm_(F4[:, :, k].transpose(1, 2), grad)
                 else:
                     grad_R.index_add_(0, start + k, torch.bmm(F4[:, :, k].transpose(1, 2), grad))
-        return None if grad_F is None else grad_F.view(B, n, L * n), grad_R, None
+        return grad_F, grad_R, None
+
+
+def _stacks(R: Tensor, B: int, L: int) -> Tensor:
+    """The B overlapping stacks of L consecutive rows of ``R (S, n, c)``: a strided view ``(B, L n, c)``."""
+    S, n, c = R.shape
+    return R.contiguous().view(S * n, c).as_strided((B, L * n, c), (n * c, c, 1))
 
 
 def banded_statistics(model: VariationalPHSModel, x: Tensor, y: Tensor, band: Tensor, position: Tensor,
