@@ -129,8 +129,8 @@ def test_whitened_rows_do_not_depend_on_the_rows_beside_them(two_trajectories):
 
 @pytest.mark.parametrize("contiguous", [True, False])
 def test_the_lagged_filter_product_and_its_gradients_equal_the_stacked_product(contiguous):
-    """The whitened rows' filter product (lag by lag, its own backward pass) against the plain batched product of
-    each row's filter with its stacked predecessors, and autograd's gradients of it."""
+    """The whitened rows' filter product (its own backward pass) against the plain batched product of each row's
+    filter with its stacked predecessors, and autograd's first and second derivatives of it."""
     from phs_torch.training.whitened import _BandedProduct
 
     gen = torch.Generator().manual_seed(3)
@@ -144,10 +144,17 @@ def test_the_lagged_filter_product_and_its_gradients_equal_the_stacked_product(c
     out = _BandedProduct.apply(F, R, None if contiguous else start)
     assert torch.allclose(out, expected, rtol=0, atol=1e-13)
     probe = torch.randn(B, n, c, generator=gen, dtype=torch.float64)
-    grads = torch.autograd.grad((out * probe).sum(), (F, R))
-    expected_grads = torch.autograd.grad((expected * probe).sum(), (F, R))
+    grads = torch.autograd.grad((out * probe).sum(), (F, R), retain_graph=True)
+    expected_grads = torch.autograd.grad((expected * probe).sum(), (F, R), retain_graph=True)
     for got, want in zip(grads, expected_grads):
         assert torch.allclose(got, want, rtol=0, atol=1e-13)
+    # twice differentiable (the Laplace approximation's Hessian of the bound)
+    second = torch.autograd.grad(sum((g.square()).sum() for g in torch.autograd.grad((out * out).sum(), (F, R),
+                                                                                      create_graph=True)), (F, R))
+    expected_second = torch.autograd.grad(sum((g.square()).sum() for g in torch.autograd.grad(
+        (expected * expected).sum(), (F, R), create_graph=True)), (F, R))
+    for got, want in zip(second, expected_second):
+        assert torch.allclose(got, want, rtol=1e-12, atol=1e-10)
 
 
 def test_windowed_joint_posterior_approaches_the_dense_one():

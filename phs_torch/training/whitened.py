@@ -179,8 +179,9 @@ class _BandedProduct(torch.autograd.Function):
         return out
 
     @staticmethod
-    @torch.autograd.function.once_differentiable
     def backward(ctx, grad: Tensor) -> tuple[Tensor | None, Tensor | None, None]:  # type: ignore[override]
+        # (torch operations only, recorded under create_graph: the Laplace approximation's Hessian differentiates
+        # the bound twice)
         F, R = ctx.saved_tensors
         start = ctx.start
         B, n = F.shape[:2]
