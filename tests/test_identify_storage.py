@@ -58,11 +58,9 @@ def _predictions(ident, bands: bool = True) -> dict[str, object]:
     x0 = torch.tensor([1.2, -0.3], dtype=D64)
     out = {"H": ident.hamiltonian(x), "E": ident.relative_energy(x), "mean": ident.rollout(x0, t),
            "R": ident.structure.dissipation().detach().clone()}
-    if ident.objective is not None or hasattr(ident.model, "train_x"):  # (a variational model's J/R posterior needs its bound)
-        out["se"] = ident.entry_standard_errors()
+    out["se"] = ident.entry_standard_errors()
     if bands:  # (no sample paths for a Matern prior on H)
-        out["samples"] = sample_identified(ident, x0, t, num_samples=6, seed=3,
-                                           structure_posterior="auto" if "se" in out else None)
+        out["samples"] = sample_identified(ident, x0, t, num_samples=6, seed=3)
     return out
 
 
@@ -102,11 +100,9 @@ def test_a_variational_identification_round_trips(tmp_path):
     before = _predictions(ident)
     path = save_identification(ident, tmp_path / "variational.ckpt")
     loaded = load_identification(path)
-    assert loaded.objective is None  # (its J/R Laplace approximation needs the bound, which a file does not hold)
-    ident.objective = None
-    before.pop("se")
-    before["samples"] = sample_identified(ident, torch.tensor([1.2, -0.3], dtype=D64), torch.linspace(0, 4, 41, dtype=D64),
-                                          num_samples=6, seed=3, structure_posterior=None)
+    # the J/R posterior (which needs the fit's bound, not in the file) is kept in it: the same bands and errors
+    assert loaded.objective is None and torch.equal(loaded.structure_posterior().covariance,
+                                                    ident.structure_posterior().covariance)
     _assert_same(before, _predictions(loaded))
     module = load_phs_checkpoint(path)
     assert type(module).__name__ == "VariationalPHSLightningModule" and module.hparams.num_inducing == 24

@@ -345,6 +345,10 @@ def test_the_one_recipe_variational_in_lightning_is_identify(tmp_path):
     loaded = load_phs_checkpoint(ckpt)
     assert loaded.recipe == "robust" and torch.equal(loaded.model.transform.mu, module.model.transform.mu)
     assert torch.equal(loaded.predict_hamiltonian(x), module.predict_hamiltonian(x))
+    # the J/R posterior of the bands, computed at the fit's end from its bound (as identify's), is in the checkpoint
+    torch.testing.assert_close(module.structure_posterior.covariance, ident.structure_posterior().covariance,
+                               rtol=1e-6, atol=0)
+    assert torch.equal(loaded.structure_posterior.covariance, module.structure_posterior.covariance)
 
 
 def test_the_one_recipe_variational_refuses_what_it_does_not_do():

@@ -110,7 +110,7 @@ def test_budget_warning_and_variational_without_standard_errors(tmp_path):
     summary, _ = _fit(sparse, tmp_path, batch_size=40)
     entries = summary.summary.entries
     assert [e.name for e in entries] == ["R[2,2]", "G[2,1]"] and all(e.std_error is None for e in entries)
-    assert any("not available for VariationalPHSModel" in n for n in summary.summary.notes)
+    assert any("not available for this VariationalPHSModel" in n for n in summary.summary.notes)
     assert not any("budget" in w for w in summary.summary.warnings)  # no L-BFGS budget for minibatch epochs
     assert summary.summary.fit["epochs"] == 1 and summary.summary.fit["loss"] is not None
 

@@ -246,7 +246,8 @@ def integrate(
     if choice == "auto" and getattr(module, "recipe", None) != "robust":
         choice = None  # the paper recipe's bands keep the learned J/R
     try:
-        posterior = band_structure_posterior(model, choice)
+        stored = module.structure_posterior  # (computed with the fit: a variational model's needs its bound)
+        posterior = band_structure_posterior(model, choice, compute=None if stored is None else lambda: stored)
         paths = module.sample_hamiltonians(num_samples, seed=seed, structure_posterior=posterior, **options)
     except (TypeError, ValueError) as err:
         raise ConfigError(f"num_samples: sampled rollouts are not available for this model ({err}); use --num_samples 0") from None

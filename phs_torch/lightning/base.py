@@ -26,6 +26,7 @@ from ..errors import ConfigError
 from ..models import hyperparameter_values
 from ..sampling import HamiltonianSamples, sample_hamiltonians
 from ..structure import PHSStructure, build_structure, validate_structure_spec
+from ..training import StructurePosterior
 from .one_recipe import recipe_checks
 from .refinement import RefineSettings, run_refinement
 
@@ -73,6 +74,9 @@ class PHSLightningModule(pl.LightningModule):
         self.fit_warnings: list[str] = []
         self.refine_settings: RefineSettings | None = None  # model.refine (phs_torch.lightning.refinement)
         self.refinement: dict[str, float] | None = None  # what the refinement did (kept in the checkpoint)
+        # the J/R posterior of the bands (Laplace), kept in the checkpoint where it was computed with the fit (a
+        # variational model's needs its fit's bound, which a checkpoint does not hold)
+        self.structure_posterior: StructurePosterior | None = None
 
     # ------------------------------------------------------------------ subclass API
     def build_model(self, data: PHSData) -> nn.Module:
@@ -213,6 +217,8 @@ class PHSLightningModule(pl.LightningModule):
         }
         if self.refinement is not None:
             checkpoint[CHECKPOINT_KEY]["refinement"] = dict(self.refinement)
+        if self.structure_posterior is not None:
+            checkpoint[CHECKPOINT_KEY]["structure_posterior"] = self.structure_posterior.to_dict()
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         payload = checkpoint.get(CHECKPOINT_KEY)
@@ -226,6 +232,11 @@ class PHSLightningModule(pl.LightningModule):
         self._pending_initial_fit = None  # the checkpoint's state replaces any initial fit
         self.refinement = payload.get("refinement")
         self.restore_model(payload)
+        record = payload.get("structure_posterior")
+        try:
+            self.structure_posterior = None if record is None else StructurePosterior.from_dict(record, self.model.structure)
+        except (KeyError, TypeError, ValueError) as err:
+            raise ConfigError(f"its J/R posterior (structure_posterior): {err}") from None
 
     # ------------------------------------------------------------------ shared prediction interface
     def _eval_model(self) -> Any:

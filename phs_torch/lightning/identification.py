@@ -6,7 +6,9 @@
 hyperparameters (the structure spec and the recipe's settings among them), its ``state_dict`` (the model with its
 units transform and the learned J/R/G entries), the model's training payload (an exact model's data and its
 errors-in-variables covariance by trajectory blocks) -- plus an ``identification`` entry: the derivative estimate,
-the warnings, the seconds and the fit's ``info``. So ``phs-torch rollout``, ``simulate`` and ``compose`` and
+the warnings, the seconds and the fit's ``info``, and the J/R posterior of the bands (its Laplace approximation,
+:func:`~phs_torch.training.laplace_structure`) where it was computed, always for a variational model, whose
+needs the fit's bound. So ``phs-torch rollout``, ``simulate`` and ``compose`` and
 :func:`~phs_torch.lightning.load_phs_checkpoint` read it like any fit's checkpoint, and :func:`load_identification`
 rebuilds the identification: its predictions equal the saved one's bit for bit (``tests/test_identify_storage.py``).
 
@@ -87,6 +89,7 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
     module.input_range = ident.info.get("input_range")
     if not exact:
         module.num_data = ident.estimate.x_smooth.shape[0]
+    module.structure_posterior = _posterior_to_keep(ident, exact)
     checkpoint: dict[str, Any] = {
         "state_dict": {k: v.detach().cpu().clone() for k, v in module.state_dict().items()},
         "hyper_parameters": dict(module.hparams),
@@ -142,8 +145,22 @@ def load_identification(path: str | Path, *, map_location: str | torch.device | 
         estimate = DerivativeEstimate(**record["estimate"]).to(device)
     except (TypeError, ValueError) as err:
         raise CheckpointError(f"{path} is a damaged identification file: its derivative estimate: {err}") from None
-    return Identification(model, model.data_structure, model.transform, estimate, list(record["warnings"]),
-                          float(record["seconds"]), dict(record["info"]))
+    ident = Identification(model, model.data_structure, model.transform, estimate, list(record["warnings"]),
+                           float(record["seconds"]), dict(record["info"]))
+    ident._posterior = module.structure_posterior  # (a variational model's: the one its fit's bound gave)
+    return ident
+
+
+def _posterior_to_keep(ident: Identification, exact: bool) -> Any:
+    """The J/R posterior the file keeps: one already computed, and a variational model's (it needs the fit's
+    bound, which the file does not hold; None where no Laplace approximation exists). An exact model's is
+    recomputed from its training data when needed."""
+    if ident._posterior is not None or exact or not ident.model.structure.is_constant:
+        return ident._posterior
+    try:
+        return ident.structure_posterior()
+    except ValueError:  # no learnable J/R entry, all at a bound, or a Hessian that is not positive definite
+        return None
 
 
 def _check_record(record: dict[str, Any], path: str | Path) -> None:

@@ -29,7 +29,7 @@ from torch import nn
 from ..likelihoods import learned_noise_covar
 from ..models import ExactPHSModel
 from ..structure import PHSStructure, named_entries
-from ..training import AT_BOUND_RTOL, entry_standard_errors
+from ..training import AT_BOUND_RTOL, StructurePosterior, entry_standard_errors
 from .base import PHSLightningModule
 from .runs import run_directory
 
@@ -59,9 +59,12 @@ class LearnedEntry:
         return self.lower_bound is not None and self.value - self.lower_bound < AT_BOUND_TOLERANCE
 
 
-def learned_entries(model: nn.Module) -> tuple[list[LearnedEntry], list[str], list[str]]:
+def learned_entries(model: nn.Module, posterior: StructurePosterior | None = None
+                    ) -> tuple[list[LearnedEntry], list[str], list[str]]:
     """The learned entries of ``model.structure``, warnings (entries at a bound, a Laplace approximation
-    that failed) and notes (standard errors not defined for the model, state-dependent parts not listed)."""
+    that failed) and notes (standard errors not defined for the model, state-dependent parts not listed). The
+    standard errors come from the model's J/R ``posterior`` where one is given (a variational model's, computed
+    with its fit), else from an exact model's marginal likelihood."""
     structure: PHSStructure = getattr(model, "data_structure", model.structure)  # (the user's, in the data's units)
     warnings: list[str] = []
     notes: list[str] = []
@@ -69,16 +72,16 @@ def learned_entries(model: nn.Module) -> tuple[list[LearnedEntry], list[str], li
         found, skipped, _ = named_entries(structure)
         notes.extend(skipped)
         errors: list[float | None] = [None] * len(found)
-        if found and isinstance(model, ExactPHSModel) and structure.is_constant:
+        if found and (isinstance(model, ExactPHSModel) or posterior is not None) and structure.is_constant:
             try:
-                se = entry_standard_errors(model)
+                se = entry_standard_errors(model, posterior)
             except ValueError as err:
                 warnings.append(f"no standard errors: {err}")
             else:
                 errors = [se[name][1] for name, _, _ in found]
         elif found and not isinstance(model, ExactPHSModel):
-            notes.append("standard errors need the exact model's marginal likelihood (Laplace approximation); "
-                         f"not available for {type(model).__name__}")
+            notes.append("standard errors need the exact model's marginal likelihood or the J/R posterior of the one "
+                         f"recipe's fit (Laplace approximation); not available for this {type(model).__name__}")
     entries = [LearnedEntry(name, float(v.detach()), se, bound) for (name, v, bound), se in zip(found, errors)]
     for k, e in enumerate(entries):
         if e.at_bound:  # a maximum on the boundary has no Gaussian approximation: no standard error
@@ -182,7 +185,7 @@ def fit_summary(module: PHSLightningModule, datamodule: Any = None, seconds: flo
     ``seconds``: the training time)."""
     model = module._eval_model()
     values = module.learned_values()
-    entries, warnings, notes = learned_entries(model)
+    entries, warnings, notes = learned_entries(model, module.structure_posterior)
     warnings = list(dict.fromkeys(list(getattr(module, "fit_warnings", [])) + warnings))  # (the recipe's checks first)
     record = module.fit_record()
     if record.get("converged") is False:

@@ -53,6 +53,7 @@ from ..training import (
     collapsed_warm_start,
     entry_values,
     hamiltonian_base_kernel,
+    laplace_structure,
     lbfgs,
     set_optimal_variational_distribution,
     split_variational_parameters,
@@ -388,8 +389,33 @@ class VariationalPHSLightningModule(PHSLightningModule):
 
     def on_train_epoch_end(self) -> None:
         self.refine_after_last_epoch()
+        self.laplace_after_last_epoch()
         values = self.learned_values()
         self.log_dict({k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}, sync_dist=True)
+
+    def laplace_after_last_epoch(self) -> None:
+        """The one recipe's J/R posterior for the bands (:func:`~phs_torch.training.laplace_structure` of the total
+        collapsed bound over the training rows, as :func:`~phs_torch.training.identify` draws them), computed once
+        the last epoch is done (before the checkpoint callback writes it: a checkpoint does not hold the rows'
+        banded noise the Hessian needs); None where there is none (a state-dependent structure, no learnable J/R
+        entry, a Hessian that is not positive definite)."""
+        trainer = self._trainer
+        if (self.recipe != "robust" or self._recipe_state is None or trainer is None or trainer.max_epochs is None
+                or self.current_epoch + 1 < trainer.max_epochs):
+            return
+        model = self._require_model()
+        if not model.structure.is_constant:
+            return
+
+        def objective() -> Tensor:
+            terms = self._recipe_terms()
+            return -collapsed_bound(model, **terms) * terms["x"].numel()
+
+        try:
+            with torch.inference_mode(False), torch.enable_grad():
+                self.structure_posterior = laplace_structure(model, objective)
+        except ValueError:
+            self.structure_posterior = None
 
     def fit_record(self) -> dict[str, Any]:
         """The last epoch's loss (the mean negative ELBO per output of its minibatches, or in collapsed mode the

@@ -39,9 +39,11 @@ class Identification:
     def structure_posterior(self) -> StructurePosterior:
         """The Laplace approximation of the learned J/R entries (:func:`~phs_torch.training.laplace_structure`,
         constant structures), computed once for the fitted model and kept (the bands and the standard errors
-        share it; a variational model's is that of its collapsed bound, :attr:`objective`). Raises ValueError for
-        a state-dependent structure, a Hessian that is not positive definite, or a variational model without its
-        objective (e.g. loaded from a file)."""
+        share it; a variational model's is that of its collapsed bound, :attr:`objective`, or the one its file
+        kept). Raises ValueError for a state-dependent structure, a Hessian that is not positive definite, or a
+        variational model with neither."""
+        if self._posterior is not None:
+            return self._posterior
         if not isinstance(self.model, ExactPHSModel) and self.objective is None:
             raise ValueError("the J/R posterior (Laplace approximation) of a variational model needs the bound it was "
                              "fitted by, which this identification does not hold")

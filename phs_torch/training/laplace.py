@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -52,6 +53,28 @@ class StructurePosterior:
             L[free.nonzero()[:, 0][:, None], free.nonzero()[:, 0][None, :]] = torch.linalg.cholesky(self.covariance[free][:, free])
         z = randn((num_samples, self.mean.numel()), generator, self.mean)
         return self.mean + z @ L.T
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain values and tensors (a checkpoint's entry, read with ``weights_only``)."""
+        return {"names": list(self.names), "shapes": [list(s) for s in self.shapes],
+                "mean": self.mean.detach().cpu().clone(), "covariance": self.covariance.detach().cpu().clone()}
+
+    @classmethod
+    def from_dict(cls, record: dict[str, Any], structure: PHSStructure) -> "StructurePosterior":
+        """The posterior of :meth:`to_dict`, checked against the ``structure`` whose raw entries it draws (a
+        ValueError naming what does not fit), on the structure's dtype and device."""
+        params = dict(structure.named_parameters())
+        names, shapes = list(record["names"]), [torch.Size(s) for s in record["shapes"]]
+        for name, shape in zip(names, shapes, strict=True):
+            if name not in params or params[name].shape != shape:
+                raise ValueError(f"its entry {name!r} {tuple(shape)} is not a parameter of the model's structure")
+        ref = next(iter(params.values()))
+        mean, cov = (torch.as_tensor(record[k]).to(ref) for k in ("mean", "covariance"))
+        k = sum(s.numel() for s in shapes)
+        if mean.shape != (k,) or cov.shape != (k, k) or not bool(torch.isfinite(cov).all() & torch.isfinite(mean).all()):
+            raise ValueError(f"its mean and covariance must be finite, ({k},) and ({k}, {k}); got "
+                             f"{tuple(mean.shape)} and {tuple(cov.shape)}")
+        return cls(names, shapes, mean, cov)
 
     def interconnections(self, structure: PHSStructure, theta: Tensor) -> tuple[Tensor, Tensor]:
         """``(J_s, R_s)``, each ``(S, n, n)``, of the constant ``structure`` at raw values ``theta (S, k)``."""
