@@ -80,7 +80,7 @@ def test_rollout_and_simulate_refuse_an_existing_output(tmp_path, capsys, comman
 
 
 def test_identify_refuses_an_existing_or_locked_output(tmp_path, capsys):
-    out = tmp_path / "same.pt"
+    out = tmp_path / "same.ckpt"
     args = ["identify", "--structure", SPEC, "--data.path", str(tmp_path / "nothing.npz"), "--out", str(out)]
     (tmp_path / "same.json").write_text("{}")
     with pytest.raises(SystemExit):
