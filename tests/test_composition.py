@@ -158,6 +158,22 @@ def test_learned_part_in_data_units_and_structure_of_the_composite():
     assert torch.allclose(mean, model.predict_gradient(xs), rtol=0.1, atol=0.1 * float(model.predict_gradient(xs).abs().max()))
 
 
+def test_constant_structure_is_assembled_once_like_the_per_state_assembly():
+    # every part constant (a learned load of a constant structure, a known motor): J_s, R_s, G_s B assembled once and
+    # broadcast equal the per-state assembly of the parts' matrices, and an in-place change of a buffer reassembles
+    samples = composite_with_learned_load().sample(4, seed=0, num_features=64)
+    assert samples.constant_structure
+    per_state = copy.deepcopy(samples)
+    per_state.constant_structure = False
+    x = random_states((4, 5, 4), 7) * 0.3
+    for got, want in zip((*samples.matrices(x), samples.input_matrix(x)), (*per_state.matrices(x), per_state.input_matrix(x))):
+        assert got.shape == want.shape and torch.allclose(got, want, rtol=0, atol=1e-14)
+    assert samples.input_matrix(x).shape == (4, 5, 4, 1) and samples.matrices(x[:, 0])[0].shape == (4, 4, 4)
+    samples.coupling.mul_(2.0)
+    per_state.coupling.mul_(2.0)
+    assert torch.allclose(samples.matrices(x)[0], per_state.matrices(x)[0], rtol=0, atol=1e-14)
+
+
 def test_parts_of_one_fitted_model_share_their_draws():
     # two loads identified once are one unknown system (H_a = H_b): sample s of both is the same H_s, so the variance
     # of their summed energy is 4 (not 2) times one copy's; another fitted model (a copy) is drawn independently

@@ -33,18 +33,38 @@ import torch
 from torch import Tensor, nn
 
 from ..dynamics import InputSignal, rollout
-from ..sampling import DEFAULT_NUM_FEATURES, GradientMethod, SampledPHS
+from ..sampling import DEFAULT_NUM_FEATURES, GradientMethod, HamiltonianSamples, SampledPHS
 from ..validation import DEFAULT_DTYPE, as_tensor, check_finite, check_int, check_times
 from .connections import Connection, Feedback, Junction
-from .parts import Part, check_parts
+from .parts import KnownSamples, Part, check_parts
 
 __all__ = ["Composite", "CompositeSamples", "energy_balance"]
+
+
+def has_constant_structure(samples: SampledPHS) -> bool:
+    """Whether the J_s, R_s and G_s of ``samples`` do not depend on the state (one per sample): a model's samples of
+    a constant structure with a constant G, a known system's constant structure, or a composite of such parts."""
+    if isinstance(samples, CompositeSamples):
+        return samples.constant_structure
+    if isinstance(samples, HamiltonianSamples):
+        structure = getattr(samples.structure, "original", samples.structure)  # (a standardised one wraps the data's)
+        constant = samples.skew is not None or structure.is_constant
+    elif isinstance(samples, KnownSamples):
+        structure = samples.system.structure
+        constant = structure.is_constant
+    else:
+        return False
+    return constant and (structure.G is None or structure.G.is_constant)
 
 
 class CompositeSamples(SampledPHS):
     r"""S joint samples of a composite (a :class:`~phs_torch.sampling.SampledPHS`): the parts' samples
     ``parts`` (each S draws), the skew coupling ``K (M, M)`` and the free-input map ``B (M, m)`` of the stacked
-    part inputs (see the module doc). States ``(S, ..., n)`` stack the parts' states in order."""
+    part inputs (see the module doc). States ``(S, ..., n)`` stack the parts' states in order.
+
+    When every part's J, R and G are constant (:func:`has_constant_structure`), the composite's
+    ``(S, n, n)`` J_s, R_s and ``(S, n, m)`` G_s B are assembled once (again after a change of dtype, device or
+    of a buffer) and broadcast over the states: a rollout's vector field then costs the parts' gradients and one batched product."""
 
     def __init__(self, parts: Sequence[SampledPHS], coupling: Tensor, free_inputs: Tensor) -> None:
         super().__init__()
@@ -61,6 +81,8 @@ class CompositeSamples(SampledPHS):
                              f"{tuple(free_inputs.shape)}")
         self.register_buffer("coupling", coupling)
         self.register_buffer("free_inputs", free_inputs)
+        self.constant_structure = all(has_constant_structure(p) for p in parts)
+        self._assembled: dict[tuple[Any, ...], tuple[Tensor, Tensor, Tensor, Tensor]] = {}
 
     @property
     def n(self) -> int:
@@ -109,23 +131,48 @@ class CompositeSamples(SampledPHS):
 
     def stacked_input_matrix(self, x: Tensor) -> Tensor:
         """:math:`\\mathrm{blkdiag}(G_i)` of all part inputs at ``x (S, ..., n)``: ``(S, ..., n, M)``."""
+        if self.constant_structure:
+            return self._constant(x)[2].expand(*x.shape[:-1], self.n, sum(self.widths))
+        return self._stacked_input_matrix(x)
+
+    def _stacked_input_matrix(self, x: Tensor) -> Tensor:
         blocks = [p.input_matrix(xi) for p, xi in zip(self.parts, self.split(x))]
         return self._block_diagonal(blocks, x.shape[:-1], self.widths)
 
-    def matrices(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        r""":math:`J_s = \mathrm{blkdiag}(J_{i,s}) + G K G^\top` and :math:`R_s = \mathrm{blkdiag}(R_{i,s})` at
-        ``x (S, ..., n)``: each ``(S, ..., n, n)``."""
+    def _assemble(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``(J_s, R_s, blkdiag(G_i), G_s B)`` at ``x (S, ..., n)``, each ``(S, ..., n, .)``."""
         Js, Rs = zip(*(p.matrices(xi) for p, xi in zip(self.parts, self.split(x))))
         batch = x.shape[:-1]
         J, R = self._block_diagonal(Js, batch, self.sizes), self._block_diagonal(Rs, batch, self.sizes)
+        G = self._stacked_input_matrix(x)
         if self.coupling.numel():
-            G = self.stacked_input_matrix(x)
             J = J + G @ self.coupling.to(G) @ G.transpose(-1, -2)
-        return J, R
+        return J, R, G, G @ self.free_inputs.to(G)
+
+    def _constant(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The constant structure's :meth:`_assemble` (assembled once at a state of ``x``'s dtype and device),
+        each reshaped to broadcast over ``x (S, ..., n)``: ``(S, 1, ..., 1, n, .)``."""
+        key = (x.dtype, x.device, tuple(b._version for b in self.buffers()))  # (an in-place change reassembles)
+        if key not in self._assembled:
+            self._assembled = {key: self._assemble(x.new_zeros(self.num_samples, 1, self.n))}
+        ones = (1,) * (x.dim() - 2)
+        return tuple(M.reshape(self.num_samples, *ones, *M.shape[-2:]) for M in self._assembled[key])  # type: ignore[return-value]
+
+    def matrices(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        r""":math:`J_s = \mathrm{blkdiag}(J_{i,s}) + G K G^\top` and :math:`R_s = \mathrm{blkdiag}(R_{i,s})` at
+        ``x (S, ..., n)``: each ``(S, ..., n, n)`` (for a constant structure views of one ``(S, n, n)`` each)."""
+        self._check(x)
+        if self.constant_structure:
+            J, R = self._constant(x)[:2]
+            return J.expand(*x.shape[:-1], self.n, self.n), R.expand(*x.shape[:-1], self.n, self.n)
+        return self._assemble(x)[:2]
 
     def input_matrix(self, x: Tensor) -> Tensor:
         """:math:`G_c = \\mathrm{blkdiag}(G_i) B` at ``x (S, ..., n)``: ``(S, ..., n, m)``."""
-        G = self.stacked_input_matrix(x)
+        self._check(x)
+        if self.constant_structure:
+            return self._constant(x)[3].expand(*x.shape[:-1], self.n, self.m)
+        G = self._stacked_input_matrix(x)
         return G @ self.free_inputs.to(G)
 
 
