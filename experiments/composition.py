@@ -2,19 +2,26 @@
 coupled by feedback (the motor's rotor torque port to the load's shaft-speed port) and driven by a voltage never
 seen together; against a model learned directly on coupled data and against the true coupled system.
 
-Each part is identified (:func:`phs_torch.identify`, structure known, H learned) from one noisy trajectory of
-its own experiment: the motor under a voltage and a dynamometer torque, the load under a prescribed shaft speed.
-The direct model is identified from one coupled trajectory of the same length under another voltage. The test:
+Each part is identified (:func:`phs_torch.identify`, structure known, H learned, the recipe's defaults) from one
+noisy trajectory of its own bench experiment, multisines in the drive's band (0.5-5 rad/s) that keep the part in its range of operation: the
+motor under a voltage and a dynamometer torque, the load under a prescribed shaft speed whose components lie below
+the load's bench resonance (the load against a speed-controlled drive, sqrt(k / J_L) = 4.5 rad/s with a quality
+factor of 9, where a component would swing the twist to three times its range in operation; coupled to the motor,
+whose inertia moves with the load's, the shaft's resonance lies at 7.7 rad/s, above the band). The direct model is
+identified from one coupled trajectory of the same length under another voltage, with the same recipe. The test:
 three initial states under a third voltage, 64 posterior samples each; the bands' coverage of the true coupled
 trajectories at 50/80/90/95 %, over all points and over the points inside the region the model's data cover
 (every part's true state within ``DEFAULT_WARN_DISTANCE`` training-state stds of its nearest training state).
 A grey-box variant of the load (known linear spring and inertia as the GP's prior mean, the GP learns the
-hardening residual) is composed as well. Where the composite's band width comes from: the composite with one
+hardening residual) is composed as well, and, for the causes of the load's error: the load from a bench with a
+component at 4.9 rad/s (at its resonance), and every model identified with a polynomial basis of degree 4 in H
+(``basis_degree=4``: the energies of an inductor, inertias and a hardening spring are polynomials). Where the composite's band width comes from: the composite with one
 learned part at a time (the other known), each learned part alone on held-out trajectories of its own experiment,
-and each part's time-GP noise std against the noise its data were given. The rollout cost of the composite's
-samples against the direct model's (n = 4 both), adaptive and with a fixed step (the same vector-field evaluations).
+and each part's time-GP noise std against the noise its data were given. The rollout cost (CPU seconds, one
+thread) of the composite's samples against the direct model's (n = 4 both), adaptive and with a fixed step (the same
+vector-field evaluations).
 
-    python experiments/composition.py --json composition.json      # ~5 min on 1 thread
+    python experiments/composition.py --json composition.json      # ~10 min on 1 thread
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ from phs_torch.systems.suite.base import multisine
 D64 = torch.float64
 DT, T_TRAIN, T_TEST, NOISE = 0.04, 20.0, 10.0, 0.01  # sampling step, lengths, noise (fraction of each state's std)
 NUM_SAMPLES = 64
+BASIS = {"basis_degree": 4}  # identify() options of the variant with a polynomial basis in H (parts and direct)
 
 
 def stacked(*signals):
@@ -93,15 +101,25 @@ def part_alone(ident, system, x0, t, u) -> dict:
         "time_gp_noise_std": noise.tolist(), "time_gp_noise_over_given": (noise / given).tolist()}
 
 
+def data_region(ident, part_truth: torch.Tensor) -> dict:
+    """Where a part's data lie against the states the coupled test visits ``part_truth (T, B, n_i)``: the largest
+    |state| of each (per component) and the fraction of the part's training states inside the box of the test's."""
+    train = ident.estimate.x_smooth
+    box = part_truth.reshape(-1, train.shape[-1]).abs().amax(0)
+    return {"train_max_abs": train.abs().amax(0).tolist(), "coupled_test_max_abs": box.tolist(),
+            "train_fraction_in_test_box": float((train.abs() <= box).all(-1).to(D64).mean())}
+
+
 def timed_rollout(samples, x0, t, u, repeats: int = 3, **solver) -> tuple[TrajectoryBands, float]:
-    """The bands of ``samples`` and the best of ``repeats`` wall times of their rollout (``solver``: the
-    ``sample_rollout`` solver arguments; default dopri5 at rtol 1e-5, atol 1e-7)."""
+    """The bands of ``samples`` and the best of ``repeats`` CPU times of their rollout (the process's CPU time on one
+    thread: on a shared machine the wall time measures the other processes too; ``solver``: the ``sample_rollout``
+    solver arguments; default dopri5 at rtol 1e-5, atol 1e-7)."""
     solver = solver or {"rtol": 1e-5, "atol": 1e-7}
     best = float("inf")
     for _ in range(repeats):
-        began = time.perf_counter()
+        began = time.process_time()
         bands = sample_rollout(samples, x0, t, u, energy=None, **solver)
-        best = min(best, time.perf_counter() - began)
+        best = min(best, time.process_time() - began)
     return bands, best
 
 
@@ -118,9 +136,11 @@ def main() -> None:
     # the parts' own experiments
     motor_u = stacked(multisine([2.0, 1.5, 1.0], [0.6, 2.1, 4.7], [0.0, 1.0, 2.0]),
                       multisine([0.5, 0.3, 0.2], [0.9, 2.9, 5.3], [0.5, 0.0, 1.5]))
-    load_u = stacked(multisine([2.5, 1.8, 1.2], [0.8, 2.5, 4.9], [0.0, 2.0, 1.0]))
+    load_u = stacked(multisine([2.5, 1.8, 1.2], [0.8, 2.5, 3.6], [0.0, 2.0, 1.0]))  # below the bench resonance
+    resonant_load_u = stacked(multisine([2.5, 1.8, 1.2], [0.8, 2.5, 4.9], [0.0, 2.0, 1.0]))  # a component at it
     xm, _, um = noisy(motor(), zero2, t_train, motor_u, args.seed)
     xl, _, ul = noisy(torsion_load(), zero2, t_train, load_u, args.seed + 1)
+    xr, _, ur = noisy(torsion_load(), zero2, t_train, resonant_load_u, args.seed + 1)
     parts = {}
     began = time.perf_counter()
     ident_motor = quiet_identify(t_train, xm, motor_structure(), um)
@@ -128,6 +148,10 @@ def main() -> None:
     began = time.perf_counter()
     ident_load = quiet_identify(t_train, xl, load_structure(), ul)
     parts["load"] = {"n": 2, "ports": ["drive"], "points": len(t_train), "seconds": time.perf_counter() - began}
+    # the causes: the load's bench at its resonance, and the H prior (a polynomial basis) on the same data
+    resonant_load = quiet_identify(t_train, xr, load_structure(), ur)
+    basis_motor = quiet_identify(t_train, xm, motor_structure(), um, **BASIS)
+    basis_load = quiet_identify(t_train, xl, load_structure(), ul, **BASIS)
     P = MOTOR_LOAD_PARAMETERS  # grey-box load: the linear spring and the inertia known, the hardening learned
 
     def known_load_energy(x):
@@ -143,11 +167,12 @@ def main() -> None:
     began = time.perf_counter()
     ident_direct = quiet_identify(t_train, xc, motor_load().structure, uc)
     direct_seconds = time.perf_counter() - began
+    ident_direct_basis = quiet_identify(t_train, xc, motor_load().structure, uc, **BASIS)
 
     # the test: three initial states under a third voltage (the parts alone: their own experiments under other inputs)
     test_u = multisine([1.8, 1.2, 0.8], [0.7, 2.3, 3.9], [0.3, 1.2, 0.0])
     motor_test_u = stacked(test_u, multisine([0.4, 0.3, 0.2], [1.1, 2.6, 4.4], [0.0, 0.7, 1.1]))
-    load_test_u = stacked(multisine([2.2, 1.5, 1.0], [0.6, 2.2, 4.1], [0.4, 1.0, 2.0]))
+    load_test_u = stacked(multisine([2.2, 1.5, 1.0], [0.6, 2.2, 3.3], [0.4, 1.0, 2.0]))  # (its bench's kind)
     x0 = torch.tensor([[0.0, 0.0, 0.0, 0.0], [0.2, 0.05, 0.1, -0.1], [-0.2, 0.1, -0.1, 0.1]], dtype=D64)
     truth = motor_load().simulate(x0, t_test, test_u)  # (T, B, 4)
 
@@ -167,7 +192,10 @@ def main() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         direct_traj = sample_identified(ident_direct, x0, t_test, test_u, num_samples=NUM_SAMPLES, seed=args.seed)
+        direct_basis_traj = sample_identified(ident_direct_basis, x0, t_test, test_u, num_samples=NUM_SAMPLES,
+                                              seed=args.seed)
     direct = TrajectoryBands.from_trajectories(t_test, direct_traj, None, DEFAULT_LEVELS)
+    direct_basis = TrajectoryBands.from_trajectories(t_test, direct_basis_traj, None, DEFAULT_LEVELS)
     # the cost of the direct model's rollout alone (its samples drawn once, as the composite's)
     from phs_torch.bands import band_structure_posterior
     from phs_torch.sampling import sample_hamiltonians
@@ -183,6 +211,12 @@ def main() -> None:
 
     inside_composed = inside_region(truth, [(ident_motor.model, slice(0, 2)), (ident_load.model, slice(2, 4))])
     inside_direct = inside_region(truth, [(ident_direct.model, slice(0, 4))])
+    causes, cause_samples = {}, {}
+    for name, (im, il) in (("basis", (basis_motor, basis_load)), ("resonant_load_bench", (ident_motor, resonant_load))):
+        cause_samples[name] = Composite([LearnedPart("motor", im, ports=["voltage", "shaft"]),
+                                         LearnedPart("load", il, ports=["drive"])], shaft).sample(NUM_SAMPLES, seed=args.seed)
+        bands_of, _ = timed_rollout(cause_samples[name], x0, t_test, test_u, repeats=1)
+        causes[name] = metrics(bands_of, truth, inside_region(truth, [(im.model, slice(0, 2)), (il.model, slice(2, 4))]))
 
     # where the composite's band width comes from: one learned part at a time (the other known), and each learned
     # part alone on held-out trajectories of its own experiment
@@ -194,6 +228,10 @@ def main() -> None:
     x0_part = torch.tensor([[0.0, 0.0], [0.1, 0.02], [-0.1, -0.02]], dtype=D64)
     parts["motor"] |= part_alone(ident_motor, motor(), x0_part, t_test, motor_test_u)
     parts["load"] |= part_alone(ident_load, torsion_load(), x0_part, t_test, load_test_u)
+    parts["motor"] |= data_region(ident_motor, truth[..., :2])
+    parts["load"] |= data_region(ident_load, truth[..., 2:])
+    parts["load (bench at its resonance)"] = {"n": 2, "ports": ["drive"], "points": len(t_train)} | data_region(
+        resonant_load, truth[..., 2:])
     balance = energy_balance(plant.sample(8, seed=args.seed), x0, t_test[:51], test_u)
     energy_scale = float(sample_rollout(plant.sample(8, seed=args.seed), x0, t_test[:51], test_u,
                                         energy="evaluate").energy.abs().max())
@@ -201,7 +239,11 @@ def main() -> None:
         "composed": metrics(composed, truth, inside_composed),
         "composed_grey_box": metrics(grey_bands, truth, inside_composed),
         "composed_one_learned_part": sources,
+        "composed_resonant_load_bench": causes["resonant_load_bench"],
+        "composed_basis": causes["basis"],
         "direct": metrics(direct, truth, inside_direct) | {"seconds": direct_seconds, "points": len(t_train)},
+        "direct_basis": metrics(direct_basis, truth, inside_region(truth, [(ident_direct_basis.model, slice(0, 4))])),
+        "basis_options": BASIS,
         "truth": {"traj_rmse": float((true_bands.mean - truth).pow(2).mean().sqrt())},
         "parts": [{"name": name} | info for name, info in parts.items()],
         "rollout_seconds": {"composed": t_composed, "direct": t_direct, "ratio": t_composed / t_direct,
@@ -214,9 +256,12 @@ def main() -> None:
     print(text)
     rows = [("(a) parts learned separately, composed", out["composed"]),
             ("(a') same, grey-box load", out["composed_grey_box"]),
+            ("(a) with the load's bench at its resonance", out["composed_resonant_load_bench"]),
+            ("(a) with a polynomial basis in H (degree 4)", out["composed_basis"]),
             ("(a) with the motor learned, the load known", sources["motor"]),
             ("(a) with the load learned, the motor known", sources["load"]),
-            ("(b) learned on coupled data", out["direct"])]
+            ("(b) learned on coupled data", out["direct"]),
+            ("(b) with a polynomial basis in H (degree 4)", out["direct_basis"])]
     rows += [(f"the {p['name']} alone, its own experiment under another input", p) for p in out["parts"] if "cov" in p]
     print("\n| model | traj RMSE | nRMSE | " + " | ".join(f"cov {float(k):.0%}" for k in out["composed"]["cov"])
           + " | 95 % width | inside |")
@@ -229,6 +274,11 @@ def main() -> None:
         if "time_gp_noise_std" in p:
             print(f"{p['name']}: time-GP noise std / the data's noise std = "
                   + ", ".join(f"{v:.1f}" for v in p["time_gp_noise_over_given"]))
+    for p in out["parts"]:
+        if "train_fraction_in_test_box" in p:
+            print(f"{p['name']}: largest |state| in its data " + ", ".join(f"{v:.2f}" for v in p["train_max_abs"])
+                  + ", in the coupled test " + ", ".join(f"{v:.2f}" for v in p["coupled_test_max_abs"])
+                  + f"; its data inside the test's box: {p['train_fraction_in_test_box']:.2f}")
     seconds = out["rollout_seconds"]
     print(f"rollout of {NUM_SAMPLES} samples, composite / direct: {seconds['ratio']:.2f} (dopri5), "
           f"{seconds['fixed_step']['ratio']:.2f} (rk4, the same evaluations)")
