@@ -123,6 +123,45 @@ def timed_rollout(samples, x0, t, u, repeats: int = 3, **solver) -> tuple[Trajec
     return bands, best
 
 
+def print_table(out: dict) -> None:
+    """The case study's table (docs/composition.md) and the diagnostics, from the figures ``out``."""
+    sources = out["composed_one_learned_part"]
+    rows = [("(a) parts learned separately, composed", out["composed"]),
+            ("(a') same, grey-box load (known linear spring and inertia, the GP learns the hardening)",
+             out["composed_grey_box"]),
+            ("(b) learned on coupled data", out["direct"]),
+            ("(c) the truth (true parts composed)", out["truth"]),
+            ("(a) with the load's bench at its resonance (a 4.9 rad/s component instead of 3.6)",
+             out["composed_resonant_load_bench"]),
+            ("(a) with a polynomial basis in H (`basis_degree=4`)", out["composed_basis"]),
+            ("(b) with a polynomial basis in H (`basis_degree=4`)", out["direct_basis"]),
+            ("(a) with the motor learned, the load known", sources["motor"]),
+            ("(a) with the load learned, the motor known", sources["load"])]
+    rows += [(f"the {p['name']} alone, its own experiment under another input", p) for p in out["parts"] if "cov" in p]
+    print("\n| model | traj RMSE | nRMSE | " + " | ".join(f"cov {float(k):.0%}" for k in out["composed"]["cov"])
+          + " | 95 % width | inside |")
+    print("|---|---|---|" + "---|" * len(out["composed"]["cov"]) + "---|---|")
+    for name, r in rows:
+        if "cov" not in r:  # the truth: its error alone
+            print(f"| {name} | {r['traj_rmse']:.1e} | |" + " |" * len(out["composed"]["cov"]) + " | |")
+            continue
+        print(f"| {name} | {r['traj_rmse']:.4f} | {r['traj_nrmse']:.3f} | "
+              + " | ".join(f"{v:.3f}" for v in r["cov"].values()) + f" | {r['width_95']:.3f} | {r['fraction_inside']:.2f} |")
+    for p in out["parts"]:
+        if "time_gp_noise_std" in p:
+            print(f"{p['name']}: time-GP noise std / the data's noise std = "
+                  + ", ".join(f"{v:.1f}" for v in p["time_gp_noise_over_given"]))
+    for p in out["parts"]:
+        if "train_fraction_in_test_box" in p:
+            print(f"{p['name']}: largest |state| in its data " + ", ".join(f"{v:.2f}" for v in p["train_max_abs"])
+                  + ", in the coupled test " + ", ".join(f"{v:.2f}" for v in p["coupled_test_max_abs"])
+                  + f"; its data inside the test's box: {p['train_fraction_in_test_box']:.2f}")
+    seconds = out["rollout_seconds"]
+    print(f"composed / direct traj RMSE: {out['composed']['traj_rmse'] / out['direct']['traj_rmse']:.2f}")
+    print(f"rollout of {seconds['num_samples']} samples, composite / direct: {seconds['ratio']:.2f} (dopri5), "
+          f"{seconds['fixed_step']['ratio']:.2f} (rk4, the same evaluations)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", help="write the figures to this JSON file")
@@ -254,34 +293,7 @@ def main() -> None:
     }
     text = json.dumps(out, indent=2)
     print(text)
-    rows = [("(a) parts learned separately, composed", out["composed"]),
-            ("(a') same, grey-box load", out["composed_grey_box"]),
-            ("(a) with the load's bench at its resonance", out["composed_resonant_load_bench"]),
-            ("(a) with a polynomial basis in H (degree 4)", out["composed_basis"]),
-            ("(a) with the motor learned, the load known", sources["motor"]),
-            ("(a) with the load learned, the motor known", sources["load"]),
-            ("(b) learned on coupled data", out["direct"]),
-            ("(b) with a polynomial basis in H (degree 4)", out["direct_basis"])]
-    rows += [(f"the {p['name']} alone, its own experiment under another input", p) for p in out["parts"] if "cov" in p]
-    print("\n| model | traj RMSE | nRMSE | " + " | ".join(f"cov {float(k):.0%}" for k in out["composed"]["cov"])
-          + " | 95 % width | inside |")
-    print("|---|---|---|" + "---|" * len(DEFAULT_LEVELS) + "---|---|")
-    for name, r in rows:
-        print(f"| {name} | {r['traj_rmse']:.4f} | {r['traj_nrmse']:.3f} | "
-              + " | ".join(f"{v:.3f}" for v in r["cov"].values()) + f" | {r['width_95']:.3f} | {r['fraction_inside']:.2f} |")
-    print(f"| (c) the truth (true parts composed) | {out['truth']['traj_rmse']:.1e} | | | | | | | |")
-    for p in out["parts"]:
-        if "time_gp_noise_std" in p:
-            print(f"{p['name']}: time-GP noise std / the data's noise std = "
-                  + ", ".join(f"{v:.1f}" for v in p["time_gp_noise_over_given"]))
-    for p in out["parts"]:
-        if "train_fraction_in_test_box" in p:
-            print(f"{p['name']}: largest |state| in its data " + ", ".join(f"{v:.2f}" for v in p["train_max_abs"])
-                  + ", in the coupled test " + ", ".join(f"{v:.2f}" for v in p["coupled_test_max_abs"])
-                  + f"; its data inside the test's box: {p['train_fraction_in_test_box']:.2f}")
-    seconds = out["rollout_seconds"]
-    print(f"rollout of {NUM_SAMPLES} samples, composite / direct: {seconds['ratio']:.2f} (dopri5), "
-          f"{seconds['fixed_step']['ratio']:.2f} (rk4, the same evaluations)")
+    print_table(out)
     if args.json:
         with open(args.json, "w") as fh:
             fh.write(text + "\n")
