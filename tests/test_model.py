@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 import warnings
 
+import gpytorch
 import numpy as np
 import pytest
 import torch
@@ -604,3 +605,35 @@ def test_the_default_prefit_start_rescues_a_collapsing_start():
         results[start] = (quiet_fit(model, start=start).loss, learned_r(model.structure))
     assert results["given"][1] < 1e-3
     assert results["prefit"][1] == pytest.approx(0.1, rel=0.25) and results["prefit"][0] < results["given"][0] - 0.1
+
+
+def test_training_covariance_equals_gpytorchs_marginal_covariance():
+    """K_y of training_covariance (the noise operator's parts added in place) against gpytorch's own
+    likelihood(model(X)).covariance_matrix, and its gradient, for the homoscedastic, the fixed-plus-learned
+    diagonal and the dense errors-in-variables noise (with a learned scale)."""
+    from phs_torch.noise import DenseNoiseGaussianLikelihood
+
+    gen = torch.Generator().manual_seed(5)
+    X = torch.randn(30, 2, dtype=D64, generator=gen)
+    dX = torch.stack([X[:, 1], -X[:, 0] - 0.3 * X[:, 1]], 1)
+    B = torch.randn(60, 60, dtype=D64, generator=gen)
+    likelihoods = [None, "fixed", DenseNoiseGaussianLikelihood(0.01 * B @ B.T / 60, learn_scale=True)]
+    for likelihood in likelihoods:
+        fixed = torch.full((30, 2), 0.05, dtype=D64) if likelihood == "fixed" else None
+        model = ExactPHSModel(X, dX, magnet_structure(), noise=fixed,
+                              likelihood=None if likelihood in (None, "fixed") else likelihood)
+        model.train()
+        with torch.no_grad():
+            for p in model.parameters():  # away from the start values, every one in play
+                p.add_(0.1)
+        K = model.training_covariance()
+        with gpytorch.settings.max_cholesky_size(10**6):
+            ref = model.likelihood(model(X)).covariance_matrix
+        torch.testing.assert_close(K, ref, rtol=0, atol=1e-13)
+        W = torch.randn(60, 60, dtype=D64, generator=gen)
+        params = [p for p in model.parameters() if p.requires_grad]
+        grads = [torch.autograd.grad((M * W).sum(), params, allow_unused=True) for M in (K, ref)]
+        for a, b in zip(*grads):
+            assert (a is None) == (b is None)
+            if a is not None:
+                torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-13)

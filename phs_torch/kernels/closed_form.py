@@ -16,7 +16,9 @@ For :math:`k = s_f^2\, \varphi(\rho)`, :math:`\rho^2 = (x - x')^\top \Lambda^{-1
 
 (Rasmussen & Williams 2006, Sec. 4.2; a Matern-nu GP is twice mean-square differentiable for nu > 2, so
 grad H exists for nu = 5/2 but not for gpytorch's other choices, 1/2 and 3/2.) With constant A the PHS blocks are assembled
-as matrix products (:func:`constant_blocks`), so that the reductions of the backward pass are BLAS calls.
+as matrix products (:func:`constant_blocks`), so that the reductions of the backward pass are BLAS calls; the
+point-major matrix of the training covariance is assembled from per-component planes over the point pairs
+(:func:`constant_matrix`), whose elementwise passes run over long contiguous rows in both directions.
 gpytorch's Matern kernel has no derivative at coincident points (its distance is a square root), which is
 why these coefficients are written out here.
 """
@@ -30,7 +32,7 @@ import torch
 from gpytorch.kernels import Kernel, MaternKernel, RBFKernel, ScaleKernel
 from torch import Tensor
 
-__all__ = ["RadialKind", "constant_blocks", "radial_coefficients", "radial_hyperparameters", "radial_kind",
+__all__ = ["RadialKind", "constant_blocks", "constant_matrix", "radial_coefficients", "radial_hyperparameters", "radial_kind",
            "radial_terms", "to_point_major", "unwrap_scale"]
 
 RadialKind = Literal["se", "matern52"]
@@ -132,6 +134,46 @@ def constant_blocks(D2: Tensor, DD: Tensor, pair_shape: torch.Size, kind: Radial
     else:
         blocks = c1.unsqueeze(-1) * P - c2.unsqueeze(-1) * quad
     return blocks.reshape(*blocks.shape[:-2], *pair_shape, n, n)
+
+
+def constant_matrix(D: Tensor, D2: Tensor, pair_shape: torch.Size, kind: RadialKind, scale: Tensor, inv_lam: Tensor,
+                    A1: Tensor | None, A2: Tensor | None) -> Tensor:
+    r"""The point-major matrix ``to_point_major(constant_blocks(...))`` (equal to rounding), assembled per pair of
+    components :math:`(i, j)` over all point pairs :math:`(a, b)`:
+
+    .. math::
+        K_{(a i), (b j)} = c_1^{ab} (M_1 A_2^\top)_{ij} - c_2^{ab}\, (M_1 d_{ab})_i\, (M_2 d_{ab})_j, \qquad
+        M = A \Lambda^{-1},\ d_{ab} = x_a - x_b,
+
+    so every elementwise pass (and its backward) runs over rows of :math:`N_1 N_2` pairs and one copy makes the
+    point-major layout (no per-pair ``(n^2, n^2)`` products).
+
+    Args:
+        D, D2: the pair differences :math:`x_a - x_b` component-major, ``(..., n, P)`` over the P pairs of
+            ``pair_shape`` ``(N1, N2)``, and their squares.
+        A1, A2: ``(*batch, n, n)`` interconnections on the left and right, or None for the identity.
+
+    Returns:
+        ``(..., N1 n, N2 n)``.
+    """
+    n = inv_lam.shape[-1]
+    N1, N2 = pair_shape
+    c1, c2 = radial_coefficients(kind, (inv_lam.unsqueeze(-2) @ D2).squeeze(-2), scale.unsqueeze(-1))  # (..., P)
+    eye = torch.eye(n, dtype=inv_lam.dtype, device=inv_lam.device)
+    B1 = eye if A1 is None else A1
+    B2 = eye if A2 is None else A2
+    M1 = B1 * inv_lam.unsqueeze(-2)  # A Lambda^{-1}: (*batch, n, n)
+    P = (M1 @ B2.transpose(-1, -2)).unsqueeze(-1)  # (*batch, n, n, 1)
+    v1 = M1 @ D  # (M1 d)_i: (..., n, P)
+    v2 = v1 if B2 is B1 else (B2 * inv_lam.unsqueeze(-2)) @ D
+    quad = v1.unsqueeze(-2) * v2.unsqueeze(-3)  # (..., n, n, P)
+    e1 = c1[..., None, None, :]
+    if kind == "se":  # one coefficient
+        K = e1 * (P - quad)
+    else:
+        K = e1 * P - c2[..., None, None, :] * quad
+    K = K.reshape(*K.shape[:-3], n, n, N1, N2).movedim(-2, -4)  # (..., N1, n, n, N2) -> point-major below
+    return K.transpose(-2, -1).reshape(*K.shape[:-4], N1 * n, N2 * n)
 
 
 def to_point_major(blocks: Tensor) -> Tensor:

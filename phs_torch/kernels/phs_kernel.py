@@ -32,7 +32,8 @@ from torch import Tensor
 
 from ..structure import PHSStructure
 from .autograd import autograd_terms
-from .closed_form import RadialKind, constant_blocks, radial_hyperparameters, radial_terms, to_point_major
+from .closed_form import (RadialKind, constant_blocks, constant_matrix, radial_hyperparameters, radial_terms,
+                          to_point_major)
 from .state_dependent import state_dependent_blocks, state_dependent_matrix
 
 __all__ = ["PHSKernel"]
@@ -137,27 +138,34 @@ class PHSKernel(Kernel):
         """A(x): (n, n) when constant, else (..., N, n, n)."""
         return self.structure.interconnection(None if self.structure.is_constant else x)
 
-    def _geometry(self, x1: Tensor, x2: Tensor, diag: bool) -> tuple[Tensor, Tensor, torch.Size]:
-        """Hyperparameter-free pair terms: D^2 ``(..., P, n)`` and D D^T ``(..., P, n n)`` with
-        D = x1 - x2 over the P pairs, and the pair shape. Cached for the last inputs without grad
-        (training evaluates the same X many times); the cache holds the inputs, so that their memory cannot be
-        reused by other tensors with the same address and shape while their key is kept."""
+    def _geometry(self, x1: Tensor, x2: Tensor, diag: bool, layout: str = "pairs") -> tuple[Tensor, Tensor, torch.Size]:
+        """Hyperparameter-free pair terms over the P pairs of the pair shape (also returned): with ``layout="pairs"``
+        D^2 ``(..., P, n)`` and D D^T ``(..., P, n n)`` for D = x1 - x2, with ``"components"`` (not ``diag``) D and
+        D^2 component-major, ``(..., n, P)`` each. Cached for the last inputs without grad (training evaluates the
+        same X many times); the cache holds the inputs, so that their memory cannot be reused by other tensors with
+        the same address and shape while their key is kept."""
         # inference tensors (torch.inference_mode, as in Lightning's test/predict) carry no version counter
         cacheable = not (x1.requires_grad or x2.requires_grad or x1.is_inference() or x2.is_inference())
         key = ((x1.data_ptr(), x1._version, x1.shape, x1.stride(), x2.data_ptr(), x2._version, x2.shape, x2.stride(),
-                diag, x1.dtype, x1.device) if cacheable else None)
+                diag, layout, x1.dtype, x1.device) if cacheable else None)
         cached = getattr(self, "_geometry_cache", None)
         if cacheable and cached is not None and cached[0] == key:
             return cached[1]
         n = self.n
-        if diag:
-            D = x1 - x2
-            pair_shape = torch.Size([D.shape[-2]])
+        if layout == "components":
+            D = x1.transpose(-1, -2).unsqueeze(-1) - x2.transpose(-1, -2).unsqueeze(-2)  # (..., n, N1, N2)
+            pair_shape = torch.Size(D.shape[-2:])
+            D = D.reshape(*D.shape[:-2], -1)
+            out = (D, D.pow(2), pair_shape)
         else:
-            D = x1.unsqueeze(-2) - x2.unsqueeze(-3)
-            pair_shape = torch.Size(D.shape[-3:-1])
-            D = D.reshape(*D.shape[:-3], -1, n)
-        out = (D.pow(2), (D.unsqueeze(-1) * D.unsqueeze(-2)).reshape(*D.shape[:-1], n * n), pair_shape)
+            if diag:
+                D = x1 - x2
+                pair_shape = torch.Size([D.shape[-2]])
+            else:
+                D = x1.unsqueeze(-2) - x2.unsqueeze(-3)
+                pair_shape = torch.Size(D.shape[-3:-1])
+                D = D.reshape(*D.shape[:-3], -1, n)
+            out = (D.pow(2), (D.unsqueeze(-1) * D.unsqueeze(-2)).reshape(*D.shape[:-1], n * n), pair_shape)
         if cacheable:
             self._geometry_cache = (key, out, (x1, x2))
         return out
@@ -167,6 +175,13 @@ class PHSKernel(Kernel):
         kind, scale, inv_lam = self.radial_hyperparameters()  # type: ignore[misc]
         D2, DD, pair_shape = self._geometry(x1, x2, diag)
         return constant_blocks(D2, DD, pair_shape, kind, scale, inv_lam, A1, A2)
+
+    def constant_matrix(self, x1: Tensor, x2: Tensor, A1: Tensor | None, A2: Tensor | None) -> Tensor:
+        r"""The point-major ``(..., N1 n, N2 n)`` matrix of :meth:`constant_blocks` (not ``diag``), assembled per pair
+        of components (:func:`~phs_torch.kernels.closed_form.constant_matrix`)."""
+        kind, scale, inv_lam = self.radial_hyperparameters()  # type: ignore[misc]
+        D, D2, pair_shape = self._geometry(x1, x2, False, layout="components")
+        return constant_matrix(D, D2, pair_shape, kind, scale, inv_lam, A1, A2)
 
     def _interconnections(self, x1: Tensor, x2: Tensor, left: bool, right: bool) -> tuple[Tensor | None, Tensor | None]:
         """A(x1) if ``left`` and A(x2) if ``right`` (else None: the identity); A(x) once when x2 is x1."""
@@ -193,9 +208,13 @@ class PHSKernel(Kernel):
         return hess
 
     def _matrix(self, x1: Tensor, x2: Tensor, left: bool, right: bool) -> Tensor:
-        """Point-major ``(..., N1 n, N2 n)`` form of :meth:`_blocks`: for a state-dependent A with the SE
-        closed-form base kernel as GEMMs (:func:`~phs_torch.kernels.state_dependent.state_dependent_matrix`)."""
-        if not (self.use_closed_form and self.state_dependent_gemm and not self.structure.is_constant and (left or right)):
+        """Point-major ``(..., N1 n, N2 n)`` form of :meth:`_blocks`: for a constant A with a closed-form base kernel
+        per pair of components (:meth:`constant_matrix`), for a state-dependent A with the SE closed-form base kernel
+        as GEMMs (:func:`~phs_torch.kernels.state_dependent.state_dependent_matrix`)."""
+        if self.use_closed_form and self.structure.is_constant:
+            self._check_inputs(x1, x2)
+            return self.constant_matrix(x1, x2, *self._interconnections(x1, x2, left, right))
+        if not (self.use_closed_form and self.state_dependent_gemm and (left or right)):
             return to_point_major(self._blocks(x1, x2, False, left, right))
         self._check_inputs(x1, x2)
         A1, A2 = self._interconnections(x1, x2, left, right)

@@ -28,6 +28,7 @@ import torch
 from gpytorch.constraints import GreaterThan
 from gpytorch.kernels import Kernel
 from gpytorch.likelihoods import FixedNoiseGaussianLikelihood, GaussianLikelihood, Likelihood
+from linear_operator.operators import DiagLinearOperator, SumLinearOperator
 from linear_operator.utils.cholesky import psd_safe_cholesky
 from torch import Tensor
 
@@ -41,7 +42,7 @@ from .initialization import initialize_from_data
 from .mean import as_hamiltonian_mean, mean_drift
 from .posterior import CrossKind, PHSPredictive, claim_structure
 
-__all__ = ["ExactPHSModel", "check_inputs"]
+__all__ = ["ExactPHSModel", "add_noise", "check_inputs"]
 
 
 def check_inputs(u: Any, N: int, m: int, name: str = "train_u") -> Tensor | None:
@@ -56,6 +57,23 @@ def check_inputs(u: Any, N: int, m: int, name: str = "train_u") -> Tensor | None
     if u.shape != (N, m):
         raise ValueError(f"`{name}` must have shape (N, m) = ({N}, {m}); got shape {tuple(u.shape)}")
     return check_finite(u, name)
+
+
+def add_noise(K: Tensor, noise: Any) -> Tensor:
+    """``K + noise`` as a new dense matrix, for a dense ``K (..., P, P)`` and a likelihood's noise covariance of the
+    same shape (a tensor, a linear operator or a sum of them): the dense parts, then the diagonal ones in place
+    (linear_operator's ``to_dense`` of the sum would build each diagonal part as a dense matrix first)."""
+    parts = list(noise.linear_ops) if isinstance(noise, SumLinearOperator) else [noise]
+    out = None
+    for part in parts:
+        if not isinstance(part, DiagLinearOperator):
+            dense = part if isinstance(part, Tensor) else part.to_dense()
+            out = K + dense if out is None else out.add_(dense)
+    out = K.clone() if out is None else out
+    for part in parts:
+        if isinstance(part, DiagLinearOperator):
+            out.diagonal(dim1=-2, dim2=-1).add_(part.diagonal(dim1=-2, dim2=-1))
+    return out
 
 
 class ExactPHSModel(PHSPredictive, gpytorch.models.ExactGP):
@@ -266,10 +284,13 @@ class ExactPHSModel(PHSPredictive, gpytorch.models.ExactGP):
 
     def training_covariance(self) -> Tensor:
         r""":math:`K_y = K_{phs}(X, X) + \Sigma` ``(N n, N n)`` at the training states, dense and differentiable
-        in the hyperparameters (what the marginal likelihood factorises)."""
+        in the hyperparameters (what the marginal likelihood factorises): the kernel matrix with the likelihood's
+        noise operator added to it in place (:func:`add_noise`)."""
+        x = self.train_x
         with exact_computations():
-            K = self.likelihood(self.forward(self.train_x)).covariance_matrix
-        if not bool(torch.isfinite(K).all()):
+            K = self.covar_module(x).to_dense()
+            K = add_noise(K, self.likelihood._shaped_noise_covar(torch.Size([K.shape[-1]])))
+        if not bool(torch.isfinite(K.sum())):  # (one reduction: NaN or inf anywhere makes the sum non-finite)
             raise FloatingPointError(
                 "the training covariance K_y has NaN/inf entries: check the hyperparameters (kernel outputscale, "
                 "lengthscales, noise) and the scale of train_x / train_dx"

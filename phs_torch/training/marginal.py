@@ -34,8 +34,8 @@ class _NegativeLogMarginal(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, Tensor]:
         L, alpha = ctx.saved_tensors
-        dK = torch.cholesky_inverse(L)
-        dK.sub_(torch.outer(alpha, alpha)).mul_(0.5 * grad)
+        half = 0.5 * float(grad)
+        dK = torch.cholesky_inverse(L).addr_(alpha, alpha, beta=half, alpha=-half)  # (one pass: no outer product)
         return dK, grad * alpha  # d/dy of 1/2 y^T K^{-1} y is K^{-1} y
 
 
