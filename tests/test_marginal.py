@@ -9,7 +9,7 @@ import torch
 
 from phs_torch import DiagonalDissipation, ExactPHSModel, InputMatrix, PHSStructure, exact_mll_loss, fit_exact, prepare_data
 from phs_torch.systems import magnet_training_data
-from phs_torch.training.marginal import negative_log_marginal
+from phs_torch.marginal import negative_log_marginal
 
 torch.set_num_threads(1)
 DT = torch.float64
@@ -33,6 +33,28 @@ def test_value_and_gradient_match_a_dense_computation() -> None:
     rK, ry = torch.autograd.grad(reference, (K, y))
     torch.testing.assert_close(gy, ry, rtol=1e-12, atol=1e-12)
     torch.testing.assert_close(0.5 * (gK + gK.T), 0.5 * (rK + rK.T), rtol=1e-10, atol=1e-12)
+
+
+def test_batched_values_gradients_and_a_matrix_that_is_not_pd() -> None:
+    """A batch of three (the time-GP's components): each value and gradient equal the dense computation of its
+    matrix; without jitter a matrix that is not PD gets the value inf and leaves the others untouched."""
+    gen = torch.Generator().manual_seed(1)
+    M = torch.randn(3, 10, 10, generator=gen, dtype=DT)
+    K = (M @ M.mT + 10 * torch.eye(10, dtype=DT)).requires_grad_(True)
+    y = torch.randn(3, 10, generator=gen, dtype=DT, requires_grad=True)
+    values = negative_log_marginal(K, y, jitter=False)
+    reference = torch.stack([0.5 * y[b] @ torch.linalg.solve(K[b], y[b]) + 0.5 * torch.logdet(K[b]) for b in range(3)])
+    torch.testing.assert_close(values, reference, rtol=1e-13, atol=0)
+    w = torch.tensor([1.0, -2.0, 0.5], dtype=DT)
+    gK, gy = torch.autograd.grad((w * values).sum(), (K, y))
+    rK, ry = torch.autograd.grad((w * reference).sum(), (K, y))
+    torch.testing.assert_close(gy, ry, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(0.5 * (gK + gK.mT), 0.5 * (rK + rK.mT), rtol=1e-10, atol=1e-12)
+    broken = K.detach().clone()
+    broken[1] = -torch.eye(10, dtype=DT)
+    values = negative_log_marginal(broken, y.detach(), jitter=False)
+    assert math.isinf(float(values[1])) and float(values[1]) > 0
+    torch.testing.assert_close(values[[0, 2]], reference.detach()[[0, 2]], rtol=1e-13, atol=0)
 
 
 @pytest.mark.parametrize("learn_gain", [False, True])

@@ -25,7 +25,7 @@ from torch import Tensor
 
 from .estimate import DerivativeEstimate
 
-__all__ = ["TimeGPJoint", "joint_posterior", "posterior_operators", "se_joint", "stationary_terms"]
+__all__ = ["TimeGPJoint", "joint_posterior", "posterior_operators", "se_joint", "stationary_kernel", "stationary_terms"]
 
 
 @dataclass
@@ -44,6 +44,21 @@ class TimeGPJoint:
         return TimeGPJoint([c * a * a for c in self.Cxx], [c * a * b for c in self.Cdx], [c * b * b for c in self.Cdd])
 
 
+def stationary_kernel(kind: str, tau: Tensor, ell: Tensor, sf2: Tensor) -> Tensor:
+    r""":math:`k(\tau)` of :func:`stationary_terms` alone (what the hyperparameter fits factorise)."""
+    if kind == "se":
+        return sf2 * torch.exp(-0.5 * tau.pow(2) / ell.pow(2))
+    if kind == "matern52":
+        a = math.sqrt(5.0) / ell
+        r = tau.abs()
+        return sf2 * (1 + a * r + a.pow(2) * r.pow(2) / 3) * torch.exp(-a * r)
+    if kind == "matern72":
+        a = math.sqrt(7.0) / ell
+        r = tau.abs()
+        return sf2 * (1 + a * r + 0.4 * a.pow(2) * r.pow(2) + a.pow(3) * r.pow(3) / 15) * torch.exp(-a * r)
+    raise ValueError(f"`kind` must be 'se', 'matern52' or 'matern72'; got {kind!r}")
+
+
 def stationary_terms(kind: str, tau: Tensor, ell: Tensor, sf2: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     r""":math:`k(\tau), k'(\tau), -k''(\tau)` of the ``"se"``, ``"matern52"`` or ``"matern72"`` kernel for lags
     ``tau (..., N, M)`` and lengthscales / variances broadcastable to it.
@@ -55,21 +70,20 @@ def stationary_terms(kind: str, tau: Tensor, ell: Tensor, sf2: Tensor) -> tuple[
     three times mean-square differentiable): :math:`k = s_f^2 (1 + a|\tau| + \tfrac25 a^2\tau^2 + \tfrac1{15}a^3|\tau|^3)
     e^{-a|\tau|}`, :math:`k' = -\tfrac{s_f^2 a^2}{15}\tau(3 + 3a|\tau| + a^2\tau^2)e^{-a|\tau|}`,
     :math:`-k'' = \tfrac{s_f^2 a^2}{15}(3 + 3a|\tau| - a^3|\tau|^3)e^{-a|\tau|}` (Rasmussen & Williams 2006, Sec. 4.2.1)."""
+    k = stationary_kernel(kind, tau, ell, sf2)
     if kind == "se":
-        k = sf2 * torch.exp(-0.5 * tau.pow(2) / ell.pow(2))
         return k, -tau / ell.pow(2) * k, (1.0 / ell.pow(2) - tau.pow(2) / ell.pow(4)) * k
     if kind == "matern52":
         a = math.sqrt(5.0) / ell
         r = tau.abs()
         e = torch.exp(-a * r)
         c = sf2 * a.pow(2) / 3
-        return sf2 * (1 + a * r + a.pow(2) * r.pow(2) / 3) * e, -c * tau * (1 + a * r) * e, c * (1 + a * r - a.pow(2) * r.pow(2)) * e
+        return k, -c * tau * (1 + a * r) * e, c * (1 + a * r - a.pow(2) * r.pow(2)) * e
     if kind == "matern72":
         a = math.sqrt(7.0) / ell
         r = tau.abs()
         e = torch.exp(-a * r)
         c = sf2 * a.pow(2) / 15
-        k = sf2 * (1 + a * r + 0.4 * a.pow(2) * r.pow(2) + a.pow(3) * r.pow(3) / 15) * e
         return k, -c * tau * (3 + 3 * a * r + a.pow(2) * r.pow(2)) * e, c * (3 + 3 * a * r - a.pow(3) * r.pow(3)) * e
     raise ValueError(f"`kind` must be 'se', 'matern52' or 'matern72'; got {kind!r}")
 

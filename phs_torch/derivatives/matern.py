@@ -32,7 +32,8 @@ from torch import Tensor
 from .banded import BandedJoint, banded_joint_posterior, posterior_reach
 from .estimate import DerivativeEstimate, assemble_estimate
 from .inputs import validated_trajectories
-from .joint import TimeGPJoint, joint_posterior, stationary_terms
+from ..marginal import negative_log_marginal
+from .joint import TimeGPJoint, joint_posterior, stationary_kernel
 from .layout import central_segment, segments
 
 __all__ = ["estimate_derivatives_matern"]
@@ -59,13 +60,12 @@ class _Hyper(torch.nn.Module):
 
 
 def _component_nll(kind: str, p: _Hyper, s: Tensor, y: Tensor) -> Tensor:
-    """Negative log marginal likelihood of each component ``(n,)`` (inf where K is not PD)."""
+    """Negative log marginal likelihood of each component ``(n,)`` (inf where K is not PD), with its closed-form
+    gradient (:func:`~phs_torch.marginal.negative_log_marginal`)."""
     ell, sf2, s2, c = p.values()
-    K, _, _ = stationary_terms(kind, s[:, None] - s[None, :], ell[:, None, None], sf2[:, None, None])
-    L, info = torch.linalg.cholesky_ex(K + s2[:, None, None] * torch.eye(s.numel(), dtype=s.dtype, device=s.device))
-    r = (y - c[:, None]).unsqueeze(-1)
-    out = 0.5 * (r * torch.cholesky_solve(r, L)).sum((-1, -2)) + L.diagonal(dim1=-2, dim2=-1).log().sum(-1)
-    return torch.where(info == 0, torch.nan_to_num(out, nan=math.inf), torch.full_like(out, math.inf))
+    K = stationary_kernel(kind, s[:, None] - s[None, :], ell[:, None, None], sf2[:, None, None])
+    K = K + s2[:, None, None] * torch.eye(s.numel(), dtype=s.dtype, device=s.device)
+    return negative_log_marginal(K, y - c[:, None], jitter=False)
 
 
 def _optimise(kind: str, p: _Hyper, s: Tensor, y: Tensor, max_iter: int) -> None:

@@ -30,7 +30,7 @@ from linear_operator.utils.cholesky import psd_safe_cholesky
 from torch import Tensor, nn
 
 from ..models import ExactPHSModel, PolynomialBasis, PolynomialMean
-from .marginal import negative_log_marginal
+from ..marginal import negative_log_marginal
 
 __all__ = ["BasisPrior", "basis_design", "basis_marginal_loss", "condition_on_basis"]
 

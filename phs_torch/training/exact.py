@@ -26,7 +26,7 @@ from ..models import ExactPHSModel
 from ..settings import exact_computations
 from ..validation import check_int, check_positive
 from .bounds import warn_at_bounds
-from .marginal import negative_log_marginal
+from ..marginal import negative_log_marginal
 from .optimizers import best_of_starts, lbfgs
 from .prefit import prefit_start
 from .results import FitResult, restore_best_point, warn_if_unmoved, warn_unexcited_gains
@@ -39,7 +39,7 @@ def exact_mll_loss(model: ExactPHSModel, mll: gpytorch.mlls.ExactMarginalLogLike
     """Negative exact marginal log likelihood per observation (``N n`` of them), training mode.
 
     ``fused`` (default): from one Cholesky factorisation with the closed-form gradient
-    (:mod:`phs_torch.training.marginal`; differentiable once). Otherwise, or with an ``mll`` given or
+    (:mod:`phs_torch.marginal`; differentiable once). Otherwise, or with an ``mll`` given or
     priors registered on the model, gpytorch's ``ExactMarginalLogLikelihood`` (differentiable twice).
     """
     if fused and mll is None and not any(True for _ in model.named_priors()):

@@ -1,0 +1,238 @@
+"""The one recipe's exact path on the magnet (N = 501), stage by stage, against each stage's flop limit.
+
+``identify`` (Matern time-GP, error model, pre-fit, coarse fit on 126 rows, final fit on all 501), then the
+Laplace approximation of the damping and 16 sampled 20 s trajectories (``sample_identified``). Each stage's wall
+and CPU seconds are taken by timers around the library functions that ``identify`` calls (nothing in the
+library changes), with the stage's evaluations and its flop count:
+
+* time-GP fits: per marginal-likelihood evaluation of a component on m points one Cholesky (m^3/3) and its
+  backward (~ m^3);
+* error model: per component the posterior's Cholesky, inverse and two products (~ 5 N^3);
+* coarse and final fit: per evaluation one Cholesky and one Cholesky inverse of K_y (P = N n outputs: P^3);
+* Laplace: the Hessian in the k learned entries, tr(K^-1 dK_i K^-1 dK_j): one factorisation and inverse and
+  k products (P^3 (1 + 2 k));
+* sampling: the random-feature draws and the rollouts' vector fields (memory-bound; no flop limit given).
+
+The limit is the flop count at this run's measured rate of a 1002 x 1002 matrix product (the machine's GEMM
+peak at that thread count). Then ``identify`` against the plain exact GP-PHS of
+``experiments/generalisation.py`` (``fit_plain``) in the same run, best of ``--repeats``, and the spread of
+``identify`` over ``--seeds`` noise seeds (max / median of the wall times). The load average is printed: on a
+shared machine compare ratios within one run.
+
+    python experiments/bench_profile.py --threads 1 2 --repeats 3 --seeds 0 1 2 3 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import statistics
+import sys
+import time
+import warnings
+from contextlib import contextmanager
+from types import SimpleNamespace
+
+import torch
+
+from phs_torch.bands import sample_identified
+from phs_torch.systems import magnet_training_data
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import generalisation  # noqa: E402  (same folder)
+from magnet_oscillator import magnet_structure  # noqa: E402
+
+identify_module = importlib.import_module("phs_torch.training.identify")
+matern = importlib.import_module("phs_torch.derivatives.matern")
+error_model = importlib.import_module("phs_torch.derivatives.error_model")
+
+
+class Stages:
+    """Wall and CPU seconds, evaluations and flops per stage, from timers put around library functions."""
+
+    def __init__(self) -> None:
+        self.wall: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
+        self.evaluations: dict[str, int] = {}
+        self.flops: dict[str, float] = {}
+
+    def add(self, stage: str, wall: float, cpu: float, evaluations: int = 0, flops: float = 0.0) -> None:
+        for table, value in ((self.wall, wall), (self.cpu, cpu), (self.evaluations, evaluations), (self.flops, flops)):
+            table[stage] = table.get(stage, 0) + value
+
+
+@contextmanager
+def patched(module, name: str, wrapper):
+    original = getattr(module, name)
+    setattr(module, name, wrapper(original))
+    try:
+        yield
+    finally:
+        setattr(module, name, original)
+
+
+def timed(stages: Stages, stage: str, count=None):
+    """A wrapper factory: time every call of the function under ``stage``; ``count(args, result)`` gives its
+    ``(evaluations, flops)``."""
+
+    def wrapper(fn):
+        def call(*args, **kwargs):
+            wall, cpu = time.perf_counter(), time.process_time()
+            out = fn(*args, **kwargs)
+            evaluations, flops = count(args, kwargs, out) if count is not None else (0, 0.0)
+            stages.add(stage, time.perf_counter() - wall, time.process_time() - cpu, evaluations, flops)
+            return out
+        return call
+
+    return wrapper
+
+
+def profile_identify(seed: int = 0, samples: int = 16) -> tuple[Stages, float]:
+    """One ``identify`` on the magnet (seed ``seed``) with per-stage timers, then its Laplace approximation and
+    ``samples`` trajectories; returns the stages and the learned damping."""
+    d = magnet_training_data(seed=seed)
+    stages = Stages()
+    time_gp = {"evaluations": 0, "flops": 0.0}
+
+    def count_nll(fn):  # every marginal-likelihood evaluation of the time-GP (the components batched)
+        def call(kind, p, s, y):
+            out = fn(kind, p, s, y)
+            m = s.numel()
+            time_gp["evaluations"] += 1
+            time_gp["flops"] += y.shape[0] * (m**3 / 3 + (m**3 if torch.is_grad_enabled() else 0))
+            return out
+        return call
+
+    def coarse_count(args, kwargs, out):
+        problem = args[0]
+        rows = problem.thinned_rows(kwargs.get("coarse_points", 150))
+        P = (problem.num_points if rows is None else rows.numel()) * problem.X.shape[1]
+        return out[2], out[2] * P**3
+
+    def final_count(args, kwargs, out):
+        model = args[0]
+        P = model.train_targets.numel()
+        return out.evaluations, out.evaluations * P**3
+
+    def posterior_count(args, kwargs, out):
+        N = args[1].numel()
+        return 0, args[2].shape[0] * 5 * N**3
+
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    with (patched(matern, "_component_nll", count_nll),
+          patched(matern, "_fit_resolved", timed(stages, "time-GP fits")),
+          patched(matern, "joint_posterior", timed(stages, "error model", posterior_count)),
+          patched(identify_module, "standardised_problem", timed(stages, "error model")),
+          patched(identify_module, "start_entries", timed(stages, "pre-fit")),
+          patched(identify_module, "coarse_fit", timed(stages, "coarse fit", coarse_count)),
+          patched(identify_module, "recipe_model", timed(stages, "final fit")),
+          patched(identify_module, "fit_exact", timed(stages, "final fit", final_count))):
+        structure = magnet_structure()
+        ident = identify_module.identify(d.t, d.x, structure, u=d.u)
+    total_wall, total_cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    stages.evaluations["time-GP fits"] = time_gp["evaluations"]
+    stages.flops["time-GP fits"] = time_gp["flops"]
+    # the error model's stage so far holds the posterior and the standardisation; the rest of the estimate
+    # (assembling it, the resolution check) is what the derivative step took beyond the time-GP fits
+    accounted = sum(stages.wall.values())
+    stages.add("rest of identify", total_wall - accounted, total_cpu - sum(stages.cpu.values()))
+
+    wall, cpu = time.perf_counter(), time.process_time()
+    posterior = ident.structure_posterior()
+    P, k = ident.model.train_targets.numel(), posterior.mean.numel()
+    stages.add("Laplace", time.perf_counter() - wall, time.process_time() - cpu, 1, P**3 * (1 + 2 * k))
+    wall, cpu = time.perf_counter(), time.process_time()
+    sample_identified(ident, d.x[0], torch.linspace(0.0, 20.0, 201, dtype=torch.float64), num_samples=samples,
+                      warn_energy=None, warn_distance=None)
+    stages.add("sampling", time.perf_counter() - wall, time.process_time() - cpu)
+    return stages, float(structure.dissipation()[1, 1].detach())
+
+
+def gemm_rate() -> float:
+    """Flops per second of a 1002 x 1002 float64 matrix product at the current thread count (best of 10)."""
+    a = torch.randn(1002, 1002, dtype=torch.float64)
+    best = float("inf")
+    for _ in range(10):
+        start = time.perf_counter()
+        a @ a
+        best = min(best, time.perf_counter() - start)
+    return 2 * 1002**3 / best
+
+
+ORDER = ("time-GP fits", "error model", "pre-fit", "coarse fit", "final fit", "rest of identify", "Laplace", "sampling")
+
+
+def print_profile(stages: Stages, rate: float, r: float) -> None:
+    print(f"  stage               wall s   CPU s   evaluations   GFlop   limit s   wall / limit    (GEMM {rate / 1e9:.1f} GFlop/s)")
+    total = 0.0
+    for stage in ORDER:
+        wall, cpu, flops = stages.wall.get(stage, 0.0), stages.cpu.get(stage, 0.0), stages.flops.get(stage, 0.0)
+        if stage in ("Laplace",):
+            print(f"  {'identify total':<18} {total:7.3f}")
+        total += wall if stage not in ("Laplace", "sampling") else 0.0
+        limit = flops / rate
+        ratio = f"{wall / limit:8.1f}x" if flops else "       -"
+        ev = stages.evaluations.get(stage, 0)
+        print(f"  {stage:<18} {wall:7.3f} {cpu:7.3f}   {ev if ev else '':>11}   {flops / 1e9:5.2f}   {limit:7.3f}   {ratio}")
+    print(f"  r = {r:.6f}", flush=True)
+
+
+def against_plain(repeats: int) -> None:
+    d = magnet_training_data(seed=0)
+    trajs = [SimpleNamespace(t=d.t, x=d.x, u=d.u)]
+    case = SimpleNamespace(make_structure=magnet_structure, n=2, entries=lambda s: {"r": s.dissipation()[1, 1]})
+
+    def best(fn):
+        times, out = [], None
+        for _ in range(repeats):
+            start = time.perf_counter()
+            out = fn()
+            times.append(time.perf_counter() - start)
+        return min(times), out
+
+    def run_identify():
+        s = magnet_structure()
+        identify_module.identify(d.t, d.x, s, u=d.u)
+        return float(s.dissipation()[1, 1].detach())
+
+    t_id, r_id = best(run_identify)
+    t_plain, fit = best(lambda: generalisation.fit_plain(case, trajs))
+    print(f"  identify {t_id:.3f} s (r {r_id:.6f}), plain exact GP-PHS {t_plain:.3f} s (r {fit.entries['r']:.4f}): "
+          f"plain / identify {t_plain / t_id:.2f}x   (best of {repeats})", flush=True)
+
+
+def seed_spread(seeds: list[int]) -> None:
+    times, evaluations = [], []
+    for seed in seeds:
+        d = magnet_training_data(seed=seed)
+        s = magnet_structure()
+        start = time.perf_counter()
+        ident = identify_module.identify(d.t, d.x, s, u=d.u)
+        times.append(time.perf_counter() - start)
+        evaluations.append(ident.info["evaluations"])
+        print(f"    seed {seed}: {times[-1]:.3f} s, {ident.info['evaluations']} marginal-likelihood evaluations, "
+              f"r {float(s.dissipation()[1, 1]):.6f}", flush=True)
+    print(f"  spread over seeds {seeds}: max / median wall {max(times) / statistics.median(times):.2f} "
+          f"(evaluations {max(evaluations) / statistics.median(evaluations):.2f})", flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    args = parser.parse_args()
+    warnings.simplefilter("ignore")
+    for threads in args.threads:
+        torch.set_num_threads(threads)
+        profile_identify()  # (warm-up: first calls, allocator)
+        print(f"magnet N = 501, {threads} thread(s), load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        stages, r = profile_identify()
+        print_profile(stages, gemm_rate(), r)
+        against_plain(args.repeats)
+        seed_spread(args.seeds)
+
+
+if __name__ == "__main__":
+    main()
