@@ -361,3 +361,26 @@ def test_entry_standard_errors_match_finite_differences_of_the_marginal_likeliho
     assert label == "R[2,2]" and value == pytest.approx(float(model.structure.dissipation()[1, 1]))
     assert se == pytest.approx(float(torch.sigmoid(torch.tensor(r0))) / math.sqrt(curvature), rel=1e-3)
     assert 0 < se < 0.2 * value
+
+
+def test_noise_covariance_of_thinned_rows_equals_those_rows_of_all():
+    """The coarse fit's noise on the thinned rows of two trajectories (built from those rows' blocks alone) equals
+    the same rows and columns of the covariance of all rows, for each noise model."""
+    from phs_torch.derivatives import estimate_with_error_model
+    from phs_torch.systems import get_suite_case
+    from phs_torch.training.recipe import standardised_problem
+
+    case = get_suite_case("pendulum")
+    trajs = case.training_data(0)
+    estimate, joint = estimate_with_error_model([tr.t for tr in trajs], [tr.x for tr in trajs])
+    gen = torch.Generator().manual_seed(0)
+    for noise in ("errors_in_variables", "derivatives", "diagonal"):
+        problem = standardised_problem(estimate, joint, None, case.make_structure(), noise)
+        rows = problem.thinned_rows(40)
+        n = problem.X.shape[1]
+        jacobian = torch.randn(problem.num_points, n, n, generator=gen, dtype=torch.float64)
+        idx = (rows[:, None] * n + torch.arange(n)).reshape(-1)
+        full = problem.noise_covariance(jacobian)
+        torch.testing.assert_close(problem.noise_covariance(jacobian, rows), full[idx][:, idx], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="ascending"):
+        problem.joint_std.restricted(rows.flip(0))

@@ -43,6 +43,20 @@ class TimeGPJoint:
         b = (1.0 / rate)[:, None, None]
         return TimeGPJoint([c * a * a for c in self.Cxx], [c * a * b for c in self.Cdx], [c * b * b for c in self.Cdd])
 
+    def restricted(self, rows: Tensor) -> TimeGPJoint:
+        """The joint of the rows ``rows`` alone (ascending indices into the trajectories' concatenated rows): each
+        trajectory's covariances at its selected rows (a trajectory without any is left out)."""
+        if rows.dim() != 1 or (rows.numel() > 1 and not bool((rows[1:] > rows[:-1]).all())):
+            raise ValueError("`rows` must be ascending row indices (N_sel,)")
+        Cxx, Cdx, Cdd, start = [], [], [], 0
+        for xx, dx, dd in zip(self.Cxx, self.Cdx, self.Cdd):
+            size = dd.shape[-1]
+            local = rows[(rows >= start) & (rows < start + size)] - start
+            start += size
+            if local.numel():
+                Cxx.append(xx[:, local][:, :, local]), Cdx.append(dx[:, local][:, :, local]), Cdd.append(dd[:, local][:, :, local])
+        return TimeGPJoint(Cxx, Cdx, Cdd)
+
 
 def stationary_kernel(kind: str, tau: Tensor, ell: Tensor, sf2: Tensor) -> Tensor:
     r""":math:`k(\tau)` of :func:`stationary_terms` alone (what the hyperparameter fits factorise)."""

@@ -79,18 +79,16 @@ class RecipeProblem:
     def noise_covariance(self, jacobian: Tensor | None, rows: Tensor | None = None) -> Tensor:
         r"""The fixed noise covariance ``(R n, R n)`` (point-major) of the regression on ``rows`` (None: all N):
         the diagonal of the derivative variances, or the dense errors-in-variables covariance with the vector
-        field's ``jacobian (N, n, n)`` (``"derivatives"``: without it, :math:`C_{dd}` alone)."""
+        field's ``jacobian (N, n, n)`` (``"derivatives"``: without it, :math:`C_{dd}` alone); ``rows`` ascending (as
+        :meth:`thinned_rows` gives them)."""
         if self.noise == "diagonal":
-            Sigma = torch.diag(self.var.reshape(-1))
-        elif isinstance(self.joint_std, BandedJoint):
+            return torch.diag((self.var if rows is None else self.var[rows]).reshape(-1))
+        if isinstance(self.joint_std, BandedJoint):
             return self.banded_noise(jacobian).dense(rows)
-        else:
-            Sigma = errors_in_variables_covariance(self.joint_std, jacobian if self.noise == "errors_in_variables" else None)
-        if rows is None:
-            return Sigma
-        n = self.X.shape[1]
-        idx = (rows[:, None] * n + torch.arange(n, device=rows.device)).reshape(-1)
-        return Sigma[idx][:, idx]
+        joint = self.joint_std
+        if rows is not None:  # (each entry depends on its own pair of rows: the rows' blocks alone, not all N^2)
+            joint, jacobian = joint.restricted(rows), None if jacobian is None else jacobian[rows]
+        return errors_in_variables_covariance(joint, jacobian if self.noise == "errors_in_variables" else None)
 
     def banded_noise(self, jacobian: Tensor | None) -> BandedNoise:
         r"""The noise of all rows as a :class:`~phs_torch.noise.BandedNoise` (the variational model's): the banded
