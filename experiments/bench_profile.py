@@ -16,8 +16,9 @@ library changes), with the stage's evaluations and its flop count:
 The limit is the flop count at this run's measured rate of a 1002 x 1002 matrix product (the machine's GEMM
 peak at that thread count). Then ``identify`` against the plain exact GP-PHS of
 ``experiments/generalisation.py`` (``fit_plain``) in the same run, best of ``--repeats``, and the spread of
-``identify`` over ``--seeds`` noise seeds (max / median of the wall times). The load average is printed: on a
-shared machine compare ratios within one run.
+``identify`` over ``--seeds`` noise seeds (max / median). Wall and CPU seconds of the process are both printed,
+with the load average: on a shared, loaded machine the wall seconds carry the other jobs, the CPU seconds (with
+one thread) the work; compare ratios within one run.
 
     python experiments/bench_profile.py --threads 1 2 --repeats 3 --seeds 0 1 2 3 4
 """
@@ -149,6 +150,15 @@ def profile_identify(seed: int = 0, samples: int = 16) -> tuple[Stages, float]:
     return stages, float(structure.dissipation()[1, 1].detach())
 
 
+def best_stages(runs: list[Stages]) -> Stages:
+    """Each stage's lowest wall and CPU seconds over ``runs`` (its evaluations and flops are the same in each)."""
+    best = Stages()
+    for stage in runs[0].wall:
+        best.add(stage, min(r.wall[stage] for r in runs), min(r.cpu[stage] for r in runs),
+                 runs[0].evaluations.get(stage, 0), runs[0].flops.get(stage, 0.0))
+    return best
+
+
 def gemm_rate() -> float:
     """Flops per second of a 1002 x 1002 float64 matrix product at the current thread count (best of 10)."""
     a = torch.randn(1002, 1002, dtype=torch.float64)
@@ -165,12 +175,13 @@ ORDER = ("time-GP fits", "error model", "pre-fit", "coarse fit", "final fit", "r
 
 def print_profile(stages: Stages, rate: float, r: float) -> None:
     print(f"  stage               wall s   CPU s   evaluations   GFlop   limit s   wall / limit    (GEMM {rate / 1e9:.1f} GFlop/s)")
-    total = 0.0
+    total = [0.0, 0.0]
     for stage in ORDER:
         wall, cpu, flops = stages.wall.get(stage, 0.0), stages.cpu.get(stage, 0.0), stages.flops.get(stage, 0.0)
-        if stage in ("Laplace",):
-            print(f"  {'identify total':<18} {total:7.3f}")
-        total += wall if stage not in ("Laplace", "sampling") else 0.0
+        if stage == "Laplace":
+            print(f"  {'identify total':<18} {total[0]:7.3f} {total[1]:7.3f}")
+        if stage not in ("Laplace", "sampling"):
+            total = [total[0] + wall, total[1] + cpu]
         limit = flops / rate
         ratio = f"{wall / limit:8.1f}x" if flops else "       -"
         ev = stages.evaluations.get(stage, 0)
@@ -178,43 +189,44 @@ def print_profile(stages: Stages, rate: float, r: float) -> None:
     print(f"  r = {r:.6f}", flush=True)
 
 
+def clocked(fn):
+    """``(wall seconds, CPU seconds of this process, fn())``."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    out = fn()
+    return time.perf_counter() - wall, time.process_time() - cpu, out
+
+
 def against_plain(repeats: int) -> None:
     d = magnet_training_data(seed=0)
     trajs = [SimpleNamespace(t=d.t, x=d.x, u=d.u)]
     case = SimpleNamespace(make_structure=magnet_structure, n=2, entries=lambda s: {"r": s.dissipation()[1, 1]})
-
-    def best(fn):
-        times, out = [], None
-        for _ in range(repeats):
-            start = time.perf_counter()
-            out = fn()
-            times.append(time.perf_counter() - start)
-        return min(times), out
 
     def run_identify():
         s = magnet_structure()
         identify_module.identify(d.t, d.x, s, u=d.u)
         return float(s.dissipation()[1, 1].detach())
 
-    t_id, r_id = best(run_identify)
-    t_plain, fit = best(lambda: generalisation.fit_plain(case, trajs))
-    print(f"  identify {t_id:.3f} s (r {r_id:.6f}), plain exact GP-PHS {t_plain:.3f} s (r {fit.entries['r']:.4f}): "
-          f"plain / identify {t_plain / t_id:.2f}x   (best of {repeats})", flush=True)
+    runs = {"identify": [clocked(run_identify) for _ in range(repeats)],
+            "plain": [clocked(lambda: generalisation.fit_plain(case, trajs).entries["r"]) for _ in range(repeats)]}
+    best = {name: (min(w for w, _, _ in rows), min(c for _, c, _ in rows), rows[0][2]) for name, rows in runs.items()}
+    (w_id, c_id, r_id), (w_pl, c_pl, r_pl) = best["identify"], best["plain"]
+    print(f"  identify {w_id:.3f} s wall, {c_id:.3f} s CPU (r {r_id:.6f}); plain exact GP-PHS {w_pl:.3f} s wall, "
+          f"{c_pl:.3f} s CPU (r {r_pl:.4f}); plain / identify {w_pl / w_id:.2f}x wall, {c_pl / c_id:.2f}x CPU "
+          f"(best of {repeats})", flush=True)
 
 
 def seed_spread(seeds: list[int]) -> None:
-    times, evaluations = [], []
+    walls, cpus, evaluations = [], [], []
     for seed in seeds:
         d = magnet_training_data(seed=seed)
         s = magnet_structure()
-        start = time.perf_counter()
-        ident = identify_module.identify(d.t, d.x, s, u=d.u)
-        times.append(time.perf_counter() - start)
-        evaluations.append(ident.info["evaluations"])
-        print(f"    seed {seed}: {times[-1]:.3f} s, {ident.info['evaluations']} marginal-likelihood evaluations, "
-              f"r {float(s.dissipation()[1, 1]):.6f}", flush=True)
-    print(f"  spread over seeds {seeds}: max / median wall {max(times) / statistics.median(times):.2f} "
-          f"(evaluations {max(evaluations) / statistics.median(evaluations):.2f})", flush=True)
+        wall, cpu, ident = clocked(lambda: identify_module.identify(d.t, d.x, s, u=d.u))
+        walls.append(wall), cpus.append(cpu), evaluations.append(ident.info["evaluations"])
+        print(f"    seed {seed}: {wall:.3f} s wall, {cpu:.3f} s CPU, {ident.info['evaluations']} marginal-likelihood "
+              f"evaluations, r {float(s.dissipation()[1, 1]):.6f}", flush=True)
+    ratio = lambda v: max(v) / statistics.median(v)  # noqa: E731
+    print(f"  spread over seeds {seeds}: max / median {ratio(walls):.2f} wall, {ratio(cpus):.2f} CPU, "
+          f"{ratio(evaluations):.2f} evaluations", flush=True)
 
 
 def main() -> None:
@@ -227,9 +239,10 @@ def main() -> None:
     for threads in args.threads:
         torch.set_num_threads(threads)
         profile_identify()  # (warm-up: first calls, allocator)
-        print(f"magnet N = 501, {threads} thread(s), load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-        stages, r = profile_identify()
-        print_profile(stages, gemm_rate(), r)
+        print(f"magnet N = 501, {threads} thread(s), load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores, "
+              f"each stage's best of {args.repeats}")
+        runs = [profile_identify() for _ in range(args.repeats)]
+        print_profile(best_stages([stages for stages, _ in runs]), gemm_rate(), runs[0][1])
         against_plain(args.repeats)
         seed_spread(args.seeds)
 
