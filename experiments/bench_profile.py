@@ -13,7 +13,8 @@ library changes), with the stage's evaluations and its flop count:
   k products (P^3 (1 + 2 k));
 * sampling: the random-feature draws and the rollouts' vector fields (memory-bound; no flop limit given).
 
-The limit is the flop count at this run's measured rate of a 1002 x 1002 matrix product (the machine's GEMM
+Then one marginal-likelihood evaluation of the final model and
+the factorisations inside it. The limit is the flop count at this run's measured rate of a 1002 x 1002 matrix product (the machine's GEMM
 peak at that thread count). Then ``identify`` against the plain exact GP-PHS of
 ``experiments/generalisation.py`` (``fit_plain``) in the same run, best of ``--repeats``, and the spread of
 ``identify`` over ``--seeds`` noise seeds (max / median). Wall and CPU seconds of the process are both printed,
@@ -38,6 +39,7 @@ from types import SimpleNamespace
 import torch
 
 from phs_torch.bands import sample_identified
+from phs_torch.training import exact_mll_loss
 from phs_torch.systems import magnet_training_data
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -89,9 +91,9 @@ def timed(stages: Stages, stage: str, count=None):
     return wrapper
 
 
-def profile_identify(seed: int = 0, samples: int = 16) -> tuple[Stages, float]:
+def profile_identify(seed: int = 0, samples: int = 16) -> tuple[Stages, float, object]:
     """One ``identify`` on the magnet (seed ``seed``) with per-stage timers, then its Laplace approximation and
-    ``samples`` trajectories; returns the stages and the learned damping."""
+    ``samples`` trajectories; returns the stages, the learned damping and the identification."""
     d = magnet_training_data(seed=seed)
     stages = Stages()
     time_gp = {"evaluations": 0, "flops": 0.0}
@@ -147,7 +149,34 @@ def profile_identify(seed: int = 0, samples: int = 16) -> tuple[Stages, float]:
     sample_identified(ident, d.x[0], torch.linspace(0.0, 20.0, 201, dtype=torch.float64), num_samples=samples,
                       warn_energy=None, warn_distance=None)
     stages.add("sampling", time.perf_counter() - wall, time.process_time() - cpu)
-    return stages, float(structure.dissipation()[1, 1].detach())
+    return stages, float(structure.dissipation()[1, 1].detach()), ident
+
+
+def one_evaluation(ident, repeats: int = 10) -> None:
+    """One marginal-likelihood value with its gradient of the final model (P = N n outputs), and the two
+    factorisations inside it, CPU milliseconds (best of ``repeats``)."""
+    model = ident.model.train()
+    params = [p for p in model.parameters() if p.requires_grad]
+
+    def best(fn) -> float:
+        times = []
+        for _ in range(repeats):
+            cpu = time.process_time()
+            fn()
+            times.append(time.process_time() - cpu)
+        return 1000 * min(times)
+
+    def evaluation() -> None:
+        for p in params:
+            p.grad = None
+        exact_mll_loss(model).backward()
+
+    with torch.no_grad():
+        K = model.training_covariance()
+    L = torch.linalg.cholesky(K)
+    print(f"  one evaluation at P = {K.shape[0]}: {best(evaluation):.1f} ms CPU, of which the Cholesky factorisation "
+          f"{best(lambda: torch.linalg.cholesky(K)):.1f} ms and the Cholesky inverse {best(lambda: torch.cholesky_inverse(L)):.1f} ms")
+    model.eval()
 
 
 def best_stages(runs: list[Stages]) -> Stages:
@@ -242,7 +271,8 @@ def main() -> None:
         print(f"magnet N = 501, {threads} thread(s), load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores, "
               f"each stage's best of {args.repeats}")
         runs = [profile_identify() for _ in range(args.repeats)]
-        print_profile(best_stages([stages for stages, _ in runs]), gemm_rate(), runs[0][1])
+        print_profile(best_stages([stages for stages, _, _ in runs]), gemm_rate(), runs[0][1])
+        one_evaluation(runs[0][2])
         against_plain(args.repeats)
         seed_spread(args.seeds)
 
