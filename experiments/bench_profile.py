@@ -13,9 +13,9 @@ library changes), with the stage's evaluations and its flop count:
   k products (P^3 (1 + 2 k));
 * sampling: the random-feature draws and the rollouts' vector fields (memory-bound; no flop limit given).
 
-Then one marginal-likelihood evaluation of the final model and
-the factorisations inside it. The limit is the flop count at this run's measured rate of a 1002 x 1002 matrix product (the machine's GEMM
-peak at that thread count). Then ``identify`` against the plain exact GP-PHS of
+The limit is the flop count at this run's measured rate of a 1002 x 1002 matrix product (the machine's
+GEMM peak at that thread count). Then one marginal-likelihood evaluation of the final model with the two
+factorisations inside it, and ``identify`` against the plain exact GP-PHS of
 ``experiments/generalisation.py`` (``fit_plain``) in the same run, best of ``--repeats``, and the spread of
 ``identify`` over ``--seeds`` noise seeds (max / median). Wall and CPU seconds of the process are both printed,
 with the load average: on a shared, loaded machine the wall seconds carry the other jobs, the CPU seconds (with
