@@ -86,6 +86,10 @@ def corr(a: Tensor, b: Tensor) -> list[float]:
     return [round(float(torch.corrcoef(torch.stack([a[:, i], b[:, i]]))[0, 1]), 3) for i in range(a.shape[1])]
 
 
+def _entries(case, structure) -> dict[str, float]:
+    return {k: round(float(v), 5) for k, v in case.entries(structure).items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--system", default="duffing", choices=list(SUITE_CASES))
@@ -107,13 +111,15 @@ def main() -> None:
     problem = standardised_problem(estimate, joint, U, structure, "errors_in_variables")
     prefit = start_entries(problem, structure)
     prefit_values, prefit_state = entry_values(structure), copy.deepcopy(structure.state_dict())
+    print(f"{args.system} x{args.longer:g}: pre-fit entries {_entries(case, structure)}")
     state, jacobian, _ = coarse_fit(problem, structure, prefit.jacobian)
+    print(f"  coarse exact fit's entries {_entries(case, structure)}")
     model, noise = variational_recipe_model(problem, structure, jacobian, state)
     U_rows = problem.U if problem.U is not None else problem.X.new_zeros(problem.num_points, 0)
     rows = TensorDataset(problem.X, problem.DX, U_rows, torch.zeros_like(problem.X))
     _collapsed_from_two_starts(model, structure, rows, noise, prefit_state, prefit_values, 3.0)
     print(f"{args.system} x{args.longer:g}: N = {problem.num_points}, band w = {noise.band.shape[1] - 1}, "
-          f"entries {({k: round(float(v), 5) for k, v in case.entries(structure).items()})} "
+          f"entries {_entries(case, structure)} "
           f"(true {case.true_entries}), fitted in {time.perf_counter() - began:.0f} s")
 
     st, X, DX = problem.standardisation, problem.X, problem.DX
