@@ -255,3 +255,32 @@ def test_banded_elbo_at_the_optimal_q_is_the_collapsed_bound(two_trajectories):
                                 learn_inducing_locations=False)
     result = fit_variational(fresh, rows, epochs=30, batch_size=16, lr=0.01, banded_noise=noise, warm_start_points=None)
     assert result.losses[-1] < result.losses[0] - 0.5
+
+
+def test_identify_variational_widens_its_drift_posterior_to_cover_the_smoothing_bias(suite_case):
+    """The suite's Duffing oscillator (10 % noise, about 25 samples per period: the time-GP's smoothing bias is a
+    sizeable part of its derivative error): with q(v) widened by the plug-in bias the drift's posterior errors
+    against the true vector field are about its std (RMS z near 1, both components), and q(v) as fitted (its
+    covariance divided back by kappa) is narrower than its errors."""
+    case = suite_case("duffing")
+    data = case.training_data(0)
+    t, x, u = [d.t for d in data], [d.x for d in data], [d.u for d in data]
+    structure = case.make_structure()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ident = identify(t, x, structure, u=u, model="variational", num_inducing=64, band=8)
+    kappa = ident.info["bias_inflation"]
+    assert kappa > 1.2
+    model, X = ident.model, torch.cat(x)
+    truth = case.system.derivative(X, None)
+    q = model.variational_strategy.variational_distribution
+    mean, covariance = q.mean.detach().clone(), q.covariance_matrix.detach().clone()
+    z = {}
+    for name, cov in (("widened", covariance), ("fitted", covariance / kappa)):
+        model.set_variational_distribution(mean, cov)
+        model.eval()
+        with torch.no_grad():
+            drift, variance = model.predict_derivative(X, None, return_var=True)
+        z[name] = ((drift - truth) / variance.sqrt()).square().mean(0).sqrt()
+    assert bool(((z["widened"] > 0.7) & (z["widened"] < 1.2)).all()), z
+    assert float(z["fitted"].max()) > 1.05, z

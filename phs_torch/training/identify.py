@@ -26,7 +26,7 @@ from typing import Any, Literal
 import torch
 from torch import Tensor
 
-from ..derivatives import TIME_KERNELS, TimeKernel, estimate_with_error_model
+from ..derivatives import TIME_KERNELS, TimeKernel, estimate_derivatives_matern, estimate_with_error_model
 from ..kernels import RadialKind
 from torch.utils.data import TensorDataset
 
@@ -36,7 +36,7 @@ from ..structure import PHSStructure
 from ..validation import check_int, check_positive
 from .basis import BasisPrior, condition_on_basis
 from .bounds import warn_at_bounds
-from .collapsed import collapsed_bound, fit_collapsed
+from .collapsed import collapsed_bound, fit_collapsed, set_optimal_variational_distribution
 from .exact import fit_exact
 from .identification import Identification
 from .optimizers import best_of_starts
@@ -191,6 +191,8 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
                                              disagreement, max_iter=max_iter, tolerance=tolerance)
             warn_at_bounds(fitted.structure)
             bound = _total_bound(fitted, problem, banded)
+            if dx is None:  # (measured derivatives carry no smoothing bias)
+                info["bias_inflation"] = _cover_smoothing_bias(fitted, problem, banded, time_kernel, window)
         else:
             fitted = recipe_model(problem, structure, jacobian, **options)
             objective = attach_basis_prior(fitted, prior)
@@ -235,6 +237,57 @@ def _collapsed_from_two_starts(model: VariationalPHSModel, structure: PHSStructu
         model.load_state_dict(first[1])
         return first[0]
     return fit
+
+
+#: rows at which :func:`_cover_smoothing_bias` compares the drift's posterior with the bias's shift (evenly spaced)
+_BIAS_ROWS = 20_000
+
+
+def _cover_smoothing_bias(model: VariationalPHSModel, problem: RecipeProblem, noise: BandedNoise,
+                          time_kernel: TimeKernel, window: int) -> float:
+    r"""Widen q(v) of the fitted ``model`` so that its drift posterior covers the time-GP's smoothing bias; returns
+    the factor :math:`\kappa \ge 1` of its covariance.
+
+    The time-GP's posterior mean is a linear smoother S of the noisy states, so its derivatives carry the bias
+    :math:`b = D S x - \dot x` besides the error its posterior covariance (the error model) describes. The bias is
+    a function of the trajectory's local shape, so it recurs each time a long trajectory passes the same states,
+    while the banded error model takes errors more than w lags apart as independent: the drift's posterior
+    contracts like :math:`1/\sqrt N` and the bias stays (``experiments/variational_long_errors.py``). The bias is
+    estimated by the plug-in of twicing (Tukey 1977), the estimator with the same hyperparameters applied to its
+    own smoothed states, :math:`\hat b = D S \hat x - D \hat x` (standardised like the derivatives,
+    ``(N, n)``); :math:`\delta` ``(N, n)`` is the shift of the drift's posterior mean that :math:`\hat b` makes
+    (q(v) at its optimum for the targets :math:`y` and for :math:`y - \hat b`), and with the drift's posterior
+    variances :math:`v` ``(N, n)`` at the rows (at most :data:`_BIAS_ROWS` of them, evenly spaced)
+
+    .. math::
+        \kappa = 1 + \sum_{t,i} \delta_{t,i}^2 \Big/ \sum_{t,i} v_{t,i},
+
+    so that the mean posterior variance of the drift at the rows equals its mean squared error, variance plus the
+    squared bias. q(v)'s mean is kept and its covariance S becomes :math:`\kappa S` (H's samples widen by
+    :math:`\sqrt\kappa`). Second-order (position-only) estimates keep q(v) as fitted (``kappa = 1``)."""
+    estimate = problem.estimate
+    if estimate.order != 1 or not all(estimate.hyperparameters):
+        return 1.0
+    again, _ = estimate_derivatives_matern(estimate.split(estimate.t), estimate.split(estimate.x_smooth),
+                                           kind=time_kernel, window=window, band=noise.band.shape[1] - 1,
+                                           hyperparameters=estimate.hyperparameters)
+    X, standardisation = problem.X, problem.standardisation
+    bias = standardisation.derivatives(again.dx.to(X) - estimate.dx.to(X))
+    rows = torch.linspace(0, X.shape[0] - 1, min(X.shape[0], _BIAS_ROWS), device=X.device).round().long()
+    q = model.variational_strategy.variational_distribution
+    mean, covariance = q.mean.detach().clone(), q.covariance_matrix.detach().clone()
+    with torch.no_grad():
+        y = model.regression_targets(X, problem.DX, problem.U)
+        set_optimal_variational_distribution(model, X, y - bias, banded_noise=noise)
+        model.eval()
+        shifted = model._model_derivative(X[rows], None)
+        model.set_variational_distribution(mean, covariance)
+        model.eval()
+        drift, variance = model._model_derivative(X[rows], None, True)
+        kappa = 1.0 + float((drift - shifted).square().sum() / variance.sum().clamp_min(1e-300))
+        model.set_variational_distribution(mean, kappa * covariance)
+    model.eval()
+    return kappa
 
 
 def _total_bound(model: VariationalPHSModel, problem: RecipeProblem, noise: BandedNoise) -> Callable[[], Tensor]:
