@@ -46,6 +46,7 @@ from ..errors import ConfigError
 from ..models import VariationalPHSModel, as_hamiltonian_mean, linear_start
 from ..noise import BandedNoise, RegressionNoise
 from ..structure import Standardisation, StandardisedStructure
+from ..training.identify import cover_smoothing_bias
 from ..training import (
     VARIATIONAL_DEFAULTS,
     coarse_fit,
@@ -197,6 +198,7 @@ class VariationalPHSLightningModule(PHSLightningModule):
         self._trajectory: Tensor | None = None  # the rows' trajectory ids (collapsed mode)
         self._last_batch: dict[str, Tensor] | None = None
         self.banded_noise: BandedNoise | None = None  # the one recipe's noise of the training rows
+        self.bias_inflation = 1.0  # the one recipe's widening of q(v)'s covariance (cover_smoothing_bias)
 
     @property
     def needs_error_model(self) -> bool:
@@ -259,6 +261,18 @@ class VariationalPHSLightningModule(PHSLightningModule):
             noise = torch.zeros_like(noise)
         collapsed_warm_start(model, TensorDataset(x, dx, u, noise), hp.warm_start_points, seed=hp.inducing_seed,
                              name="model.warm_start_points")
+
+    def on_fit_end(self) -> None:
+        """The one recipe's last steps: q(v) widened to cover the time-GP's smoothing bias
+        (:func:`~phs_torch.training.identify.cover_smoothing_bias`, with the data module's time kernel), then the
+        checks of every module."""
+        if self.recipe == "robust" and self._recipe_state is not None and self.banded_noise is not None:
+            datamodule = getattr(self._trainer, "datamodule", None) if self._trainer is not None else None
+            kernel = getattr(datamodule, "hparams", {}).get("time_kernel", "matern52") if datamodule is not None else "matern52"
+            if kernel in ("matern52", "matern72"):  # (the banded error model's kernels)
+                self.bias_inflation = cover_smoothing_bias(self._require_model(), self._recipe_state["problem"],
+                                                           self.banded_noise, kernel, self.hparams.window)
+        super().on_fit_end()
 
     def checkpoint_payload(self) -> dict[str, Any]:
         model = self._require_model()

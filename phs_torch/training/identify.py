@@ -192,7 +192,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             warn_at_bounds(fitted.structure)
             bound = _total_bound(fitted, problem, banded)
             if dx is None:  # (measured derivatives carry no smoothing bias)
-                info["bias_inflation"] = _cover_smoothing_bias(fitted, problem, banded, time_kernel, window)
+                info["bias_inflation"] = cover_smoothing_bias(fitted, problem, banded, time_kernel, window)
         else:
             fitted = recipe_model(problem, structure, jacobian, **options)
             objective = attach_basis_prior(fitted, prior)
@@ -239,11 +239,11 @@ def _collapsed_from_two_starts(model: VariationalPHSModel, structure: PHSStructu
     return fit
 
 
-#: rows at which :func:`_cover_smoothing_bias` compares the drift's posterior with the bias's shift (evenly spaced)
+#: rows at which :func:`cover_smoothing_bias` compares the drift's posterior with the bias's shift (evenly spaced)
 _BIAS_ROWS = 20_000
 
 
-def _cover_smoothing_bias(model: VariationalPHSModel, problem: RecipeProblem, noise: BandedNoise,
+def cover_smoothing_bias(model: VariationalPHSModel, problem: RecipeProblem, noise: BandedNoise,
                           time_kernel: TimeKernel, window: int) -> float:
     r"""Widen q(v) of the fitted ``model`` so that its drift posterior covers the time-GP's smoothing bias; returns
     the factor :math:`\kappa \ge 1` of its covariance.
@@ -271,13 +271,15 @@ def _cover_smoothing_bias(model: VariationalPHSModel, problem: RecipeProblem, no
     again, _ = estimate_derivatives_matern(estimate.split(estimate.t), estimate.split(estimate.x_smooth),
                                            kind=time_kernel, window=window, band=noise.band.shape[1] - 1,
                                            hyperparameters=estimate.hyperparameters)
-    X, standardisation = problem.X, problem.standardisation
-    bias = standardisation.derivatives(again.dx.to(X) - estimate.dx.to(X))
+    X = problem.X.to(model.inducing_points)
+    DX, U = problem.DX.to(X), None if problem.U is None else problem.U.to(X)
+    bias = problem.standardisation.derivatives(again.dx.to(X) - estimate.dx.to(X))
     rows = torch.linspace(0, X.shape[0] - 1, min(X.shape[0], _BIAS_ROWS), device=X.device).round().long()
     q = model.variational_strategy.variational_distribution
     mean, covariance = q.mean.detach().clone(), q.covariance_matrix.detach().clone()
+    training = model.training
     with torch.no_grad():
-        y = model.regression_targets(X, problem.DX, problem.U)
+        y = model.regression_targets(X, DX, U)
         set_optimal_variational_distribution(model, X, y - bias, banded_noise=noise)
         model.eval()
         shifted = model._model_derivative(X[rows], None)
@@ -286,7 +288,7 @@ def _cover_smoothing_bias(model: VariationalPHSModel, problem: RecipeProblem, no
         drift, variance = model._model_derivative(X[rows], None, True)
         kappa = 1.0 + float((drift - shifted).square().sum() / variance.sum().clamp_min(1e-300))
         model.set_variational_distribution(mean, kappa * covariance)
-    model.eval()
+    model.train(training)
     return kappa
 
 
