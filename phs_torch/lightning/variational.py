@@ -21,7 +21,8 @@ number of inducing points, so that ``load_phs_checkpoint`` builds a skeleton and
 (time-GP windows of ``window`` points), :meth:`build_model` standardises the problem and runs the pre-fit,
 :meth:`initial_fit` the first exact fit on a thinned subset (its hyperparameters start the variational model, its
 vector field's Jacobian enters the banded errors-in-variables noise), the epochs are L-BFGS steps on the collapsed
-bound with that noise, and the end of ``fit`` warns about entries at a bound or far from the pre-fit.
+bound with that noise, and the end of ``fit`` widens q(v) to cover the time-GP's smoothing bias
+(:func:`~phs_torch.training.identify.cover_smoothing_bias`) and warns about entries at a bound or far from the pre-fit.
 ``recipe: paper`` is the model as below, on the data's (or the second-order units') own scale.
 
 ``fit_mode: collapsed`` trains instead by L-BFGS on the collapsed (Titsias) bound of all the data at

@@ -12,7 +12,9 @@ lags (windows of ``window`` points, :func:`~phs_torch.derivatives.estimate_with_
 standardisation, pre-fit and first exact fit on a thinned subset, then a
 :class:`~phs_torch.models.VariationalPHSModel` with ``num_inducing`` inducing values of H, fitted by the
 collapsed bound (:func:`~phs_torch.training.fit_collapsed`) with the banded errors-in-variables noise
-(:mod:`phs_torch.noise.banded`), in O(N) time and memory.
+(:mod:`phs_torch.noise.banded`), in O(N) time and memory; q(v) is then widened so that the drift's posterior
+covers the time-GP's smoothing bias, which the banded error model takes as averaging out over a long trajectory
+(:func:`cover_smoothing_bias`; its factor in ``info["bias_inflation"]``).
 """
 
 from __future__ import annotations
