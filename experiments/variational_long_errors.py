@@ -16,11 +16,13 @@ true vector field f and true derivatives, in standardised units:
   half of every trajectory: the correlation of the two posterior means' errors (near 0 for errors from
   independent noise, near 1 for an error the data repeat);
 * **its source**: the time-GP's smoothing bias, the estimator (hyperparameters fixed) applied to the noise-free
-  states, :math:`b_t = \\hat{\\dot x}[x_{true}]_t - \\dot x_t`, and the drift error q(v) gives on targets
-  f + b alone (the bias part) and on the rest of the residual;
+  states, of the smoothed states :math:`b_x` and of the derivatives :math:`b_d`, and the residual's,
+  :math:`b = b_d - J_f b_x` to first order; the drift error q(v) gives on targets f + b alone (the bias part) and
+  on the rest of the residual;
 * **a plug-in bias correction** (twicing, Tukey 1977): the estimator applied to its own smoothed states,
   :math:`\\hat b = \\hat{\\dot x}[\\hat x] - \\hat{\\dot x}`, subtracted from the derivatives; the drift error
-  and z with those targets.
+  and z with those targets; and q(v) widened by the last step of ``identify(model="variational")``
+  (:func:`~phs_torch.training.identify.cover_smoothing_bias`): its factor and z.
 
 Run:  python experiments/variational_long_errors.py --system duffing --longer 20   [--threads 1]
 """
@@ -46,7 +48,7 @@ from phs_torch.derivatives import estimate_derivatives_matern, estimate_with_err
 from phs_torch.noise import BandedNoise  # noqa: E402
 from phs_torch.systems.suite import SUITE_CASES, get_suite_case  # noqa: E402
 from phs_torch.training.collapsed import set_optimal_variational_distribution  # noqa: E402
-from phs_torch.training.identify import _collapsed_from_two_starts, _stacked_inputs  # noqa: E402
+from phs_torch.training.identify import _collapsed_from_two_starts, _stacked_inputs, cover_smoothing_bias  # noqa: E402
 from phs_torch.training.recipe import (  # noqa: E402
     coarse_fit,
     entry_values,
@@ -161,8 +163,13 @@ def main() -> None:
     hyper = estimate.hyperparameters
     band = noise.band.shape[1] - 1
     clean, _ = estimate_derivatives_matern(t, [tr.x_true for tr in trajs], window=256, band=band, hyperparameters=hyper)
-    bias = st.derivatives(clean.dx) - DX_true
-    print(f"time-GP smoothing bias of the derivatives: RMS {rms(bias)} of the derivative error RMS {rms(DX - DX_true)}")
+    X_true = st.states(torch.cat([tr.x_true for tr in trajs]))
+    field = lambda z: st.derivatives(case.system.derivative(st.data_states(z), None))  # noqa: E731
+    jacobian = torch.func.vmap(torch.func.jacrev(lambda z: field(z[None])[0]))(X_true)  # (N, n, n)
+    bias_x, bias_d = st.states(clean.x_smooth) - X_true, st.derivatives(clean.dx) - DX_true
+    bias = bias_d - (jacobian @ bias_x.unsqueeze(-1)).squeeze(-1)  # the residual's bias, to first order
+    print(f"time-GP smoothing bias: of the states RMS {rms(bias_x)} (their error {rms(X - X_true)}), of the derivatives "
+          f"{rms(bias_d)} (their error {rms(DX - DX_true)}), of the residual {rms(bias)} (its RMS {rms(residual)})")
     for name, r in (("bias part", bias), ("rest", residual - bias)):
         m, _ = drift_posterior(model, X, f_true + r, noise)
         print(f"  targets f + {name}: drift error RMS {rms(m - f_true)}, correlation with the data's {corr(m - f_true, error)}")
@@ -174,6 +181,14 @@ def main() -> None:
         yc = model.regression_targets(X, corrected, problem.U)
     m, v = drift_posterior(model, X, yc, noise)
     print(f"plug-in bias correction (twicing): derivative error RMS {rms(corrected - DX_true)}, drift error RMS "
+          f"{rms(m - f_true)}, z RMS {rms((m - f_true) / v.sqrt())}")
+
+    drift_posterior(model, X, y, noise)  # q(v) at its optimum again, then widened as identify does
+    kappa = cover_smoothing_bias(model, problem, noise, "matern52", 256)
+    model.eval()
+    with torch.no_grad():
+        m, v = model._model_derivative(X, None, True)
+    print(f"q(v) widened by cover_smoothing_bias (identify's last step): kappa {kappa:.3g}, drift error RMS "
           f"{rms(m - f_true)}, z RMS {rms((m - f_true) / v.sqrt())}")
 
 
