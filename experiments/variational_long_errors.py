@@ -170,7 +170,7 @@ def main() -> None:
     bias = bias_d - (jacobian @ bias_x.unsqueeze(-1)).squeeze(-1)  # the residual's bias, to first order
     print(f"time-GP smoothing bias: of the states RMS {rms(bias_x)} (their error {rms(X - X_true)}), of the derivatives "
           f"{rms(bias_d)} (their error {rms(DX - DX_true)}), of the residual {rms(bias)} (its RMS {rms(residual)})")
-    for name, r in (("bias part", bias), ("rest", residual - bias)):
+    for name, r in (("the derivatives' bias", bias_d), ("the residual's bias", bias), ("the rest (residual - the derivatives' bias)", residual - bias_d)):
         m, _ = drift_posterior(model, X, f_true + r, noise)
         print(f"  targets f + {name}: drift error RMS {rms(m - f_true)}, correlation with the data's {corr(m - f_true, error)}")
 
