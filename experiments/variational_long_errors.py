@@ -181,7 +181,8 @@ def main() -> None:
         yc = model.regression_targets(X, corrected, problem.U)
     m, v = drift_posterior(model, X, yc, noise)
     print(f"plug-in bias correction (twicing): derivative error RMS {rms(corrected - DX_true)}, drift error RMS "
-          f"{rms(m - f_true)}, z RMS {rms((m - f_true) / v.sqrt())}")
+          f"{rms(m - f_true)}, z RMS {rms((m - f_true) / v.sqrt())}; the factor of cover_smoothing_bias per component "
+          f"{[round(float(k), 2) for k in 1 + (mean - m).square().sum(0) / var.sum(0)]}")
 
     drift_posterior(model, X, y, noise)  # q(v) at its optimum again, then widened as identify does
     kappa = cover_smoothing_bias(model, problem, noise, "matern52", 256)
