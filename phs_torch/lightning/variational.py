@@ -21,8 +21,9 @@ number of inducing points, so that ``load_phs_checkpoint`` builds a skeleton and
 (time-GP windows of ``window`` points), :meth:`build_model` standardises the problem and runs the pre-fit,
 :meth:`initial_fit` the first exact fit on a thinned subset (its hyperparameters start the variational model, its
 vector field's Jacobian enters the banded errors-in-variables noise), the epochs are L-BFGS steps on the collapsed
-bound with that noise, and the end of ``fit`` widens q(v) to cover the time-GP's smoothing bias
-(:func:`~phs_torch.training.identify.cover_smoothing_bias`) and warns about entries at a bound or far from the pre-fit.
+bound with that noise; after the last epoch q(v) is widened to cover the time-GP's smoothing bias
+(:func:`~phs_torch.training.identify.cover_smoothing_bias`), its J/R posterior computed, and the end of ``fit`` warns
+about entries at a bound or far from the pre-fit.
 ``recipe: paper`` is the model as below, on the data's (or the second-order units') own scale.
 
 ``fit_mode: collapsed`` trains instead by L-BFGS on the collapsed (Titsias) bound of all the data at
@@ -270,18 +271,6 @@ class VariationalPHSLightningModule(PHSLightningModule):
         collapsed_warm_start(model, TensorDataset(x, dx, u, noise), hp.warm_start_points, seed=hp.inducing_seed,
                              name="model.warm_start_points")
 
-    def on_fit_end(self) -> None:
-        """The one recipe's last steps: q(v) widened to cover the time-GP's smoothing bias
-        (:func:`~phs_torch.training.identify.cover_smoothing_bias`, with the data module's time kernel), then the
-        checks of every module."""
-        if self.recipe == "robust" and self._recipe_state is not None and self.banded_noise is not None:
-            datamodule = getattr(self._trainer, "datamodule", None) if self._trainer is not None else None
-            kernel = getattr(datamodule, "hparams", {}).get("time_kernel", "matern52") if datamodule is not None else "matern52"
-            if kernel in ("matern52", "matern72"):  # (the banded error model's kernels)
-                self.bias_inflation = cover_smoothing_bias(self._require_model(), self._recipe_state["problem"],
-                                                           self.banded_noise, kernel, self.hparams.window)
-        super().on_fit_end()
-
     def checkpoint_payload(self) -> dict[str, Any]:
         model = self._require_model()
         return {"num_data": self.num_data, "num_inducing": model.num_inducing, "units": self.units}
@@ -404,21 +393,28 @@ class VariationalPHSLightningModule(PHSLightningModule):
 
     def on_train_epoch_end(self) -> None:
         self.refine_after_last_epoch()
-        self.laplace_after_last_epoch()
+        self.finish_after_last_epoch()
         values = self.learned_values()
         self.log_dict({k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}, sync_dist=True)
 
-    def laplace_after_last_epoch(self) -> None:
-        """The one recipe's J/R posterior for the bands (:func:`~phs_torch.training.laplace_structure` of the total
-        collapsed bound over the training rows, as :func:`~phs_torch.training.identify` draws them), computed once
-        the last epoch is done (before the checkpoint callback writes it: a checkpoint does not hold the rows'
-        banded noise the Hessian needs); None where there is none (a state-dependent structure, no learnable J/R
-        entry, a Hessian that is not positive definite)."""
+    def finish_after_last_epoch(self) -> None:
+        """The one recipe's last steps, as :func:`~phs_torch.training.identify` takes them, once the last epoch is
+        done and before the checkpoint callback writes it (a checkpoint does not hold the rows' banded noise both
+        need): q(v) widened to cover the time-GP's smoothing bias
+        (:func:`~phs_torch.training.identify.cover_smoothing_bias`, with the data module's time kernel; the factor in
+        :attr:`bias_inflation`), then the J/R posterior of the bands (:func:`~phs_torch.training.laplace_structure`
+        of the total collapsed bound over the training rows; None where there is none: a state-dependent structure,
+        no learnable J/R entry, a Hessian that is not positive definite)."""
         trainer = self._trainer
-        if (self.recipe != "robust" or self._recipe_state is None or trainer is None or trainer.max_epochs is None
-                or self.current_epoch + 1 < trainer.max_epochs):
+        if (self.recipe != "robust" or self._recipe_state is None or self.banded_noise is None or trainer is None
+                or trainer.max_epochs is None or self.current_epoch + 1 < trainer.max_epochs):
             return
         model = self._require_model()
+        datamodule = getattr(trainer, "datamodule", None)
+        kernel = getattr(datamodule, "hparams", {}).get("time_kernel", "matern52") if datamodule is not None else "matern52"
+        if kernel in ("matern52", "matern72"):  # (the banded error model's kernels)
+            self.bias_inflation = cover_smoothing_bias(model, self._recipe_state["problem"], self.banded_noise, kernel,
+                                                       self.hparams.window)
         if not model.structure.is_constant:
             return
 
