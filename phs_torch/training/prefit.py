@@ -98,13 +98,29 @@ def prefit_structure(structure: PHSStructure, x: Tensor, y: Tensor, *, weights: 
         return PrefitResult(float("nan"), seconds=time.perf_counter() - start_time)
     initial = [p.detach().clone() for _, p, _ in params]
 
+    if structure.is_constant:
+        # A constant: the normal equations are quadratic in A, through moments of the data that do not depend on
+        # it (accumulated once), so an evaluation costs O(n^3 K^2), not O(N n K):
+        # T_i[k j, l m] = sum_b w_bi dphi_bkj dphi_blm, V_i[k j] = sum_b w_bi y_bi dphi_bkj, s = sum w y^2
+        flat = dphi.reshape(N, K * n)
+        T = torch.stack([(flat * w[:, i, None]).T @ flat for i in range(n)]).view(n, K, n, K, n)
+        V = torch.stack([flat.T @ (w[:, i] * y[:, i]) for i in range(n)]).view(n, K, n)
+        s = (w * y.square()).sum()
+
     def objective(rel_ridge: float = ridge) -> tuple[Tensor, Tensor]:
         A = structure.interconnection(None if structure.is_constant else x)
-        A = A.expand(N, n, n) if A.dim() == 2 else A
+        eye = torch.eye(K, dtype=x.dtype, device=x.device)
+        if structure.is_constant:
+            normal = torch.einsum("ij,im,ikjlm->kl", A, A, T)
+            normal = 0.5 * (normal + normal.T)
+            lam = rel_ridge * normal.diagonal().mean().clamp_min(1e-300)
+            rhs = torch.einsum("ij,ikj->k", A, V)
+            c = torch.linalg.solve(normal + lam * eye, rhs)
+            return (s - 2 * c @ rhs + c @ normal @ c + lam * c.pow(2).sum()) / (N * n), c
         Psi = torch.einsum("bij,bkj->bik", A, dphi).reshape(N * n, K) * sw[:, None]
         normal = Psi.T @ Psi
         lam = rel_ridge * normal.diagonal().mean().clamp_min(1e-300)
-        c = torch.linalg.solve(normal + lam * torch.eye(K, dtype=x.dtype, device=x.device), Psi.T @ yw)
+        c = torch.linalg.solve(normal + lam * eye, Psi.T @ yw)
         return ((yw - Psi @ c).pow(2).sum() + lam * c.pow(2).sum()) / (N * n), c
 
     best: tuple[float, list[Tensor]] | None = None
@@ -196,7 +212,12 @@ def _drift_jacobian(structure: PHSStructure, x: Tensor, mu: Tensor, sd: Tensor, 
         A = structure.interconnection(None if structure.is_constant else xg)
         return grad @ A.detach().T if A.dim() == 2 else (A @ grad.unsqueeze(-1)).squeeze(-1)
 
-    return field_jacobian(drift, x)
+    # (pointwise: in chunks of rows, so that autograd's graph of the monomials stays small for long data)
+    return torch.cat([field_jacobian(drift, x[a:a + _JACOBIAN_ROWS]) for a in range(0, x.shape[0], _JACOBIAN_ROWS)])
+
+
+#: rows per chunk of the pre-fit's drift Jacobian
+_JACOBIAN_ROWS = 1 << 16
 
 
 def prefit_start(model: nn.Module, degree: int = 4, warn_rel_std: float = 0.25) -> PrefitResult:
