@@ -314,3 +314,14 @@ def test_identify_variational_widens_its_drift_posterior_to_cover_the_smoothing_
         z[name] = ((drift - truth) / variance.sqrt()).square().mean(0).sqrt()
     assert bool(((z["widened"] > 0.7) & (z["widened"] < 1.2)).all()), z
     assert float(z["fitted"].max()) > 1.05, z
+
+
+def test_the_band_built_in_chunks_equals_the_band_built_at_once(two_trajectories, monkeypatch):
+    """Chunks of rows (here 7, across the trajectories' boundary) give the band of one chunk bit for bit."""
+    import phs_torch.noise.banded as banded
+
+    estimate, dense, jacobian = two_trajectories
+    joint, position = BandedJoint.from_dense(dense, 9), trajectory_positions(estimate.trajectory)
+    whole = banded.errors_in_variables_band(joint, position, jacobian)
+    monkeypatch.setattr(banded, "_BAND_ROWS", 7)
+    assert torch.equal(banded.errors_in_variables_band(joint, position, jacobian), whole)

@@ -34,15 +34,6 @@ from .regression import trajectory_positions
 __all__ = ["BandedNoise", "block_innovations", "errors_in_variables_band", "past_blocks"]
 
 
-def _shifted(values: Tensor, position: Tensor, width: int) -> Tensor:
-    """``(N, w + 1, ...)``: entry ``[t, d] = values[t - d]`` where t - d is in t's trajectory (else ``values[t]``)."""
-    N = values.shape[0]
-    d = torch.arange(width + 1, device=values.device)
-    src = torch.arange(N, device=values.device)[:, None] - d
-    src = torch.where(d <= position[:, None], src, torch.arange(N, device=values.device)[:, None])
-    return values[src]
-
-
 def _cholesky(A: Tensor) -> Tensor:
     """Batched lower Cholesky factors of ``A (B, k, k)``; the few matrices that are not positive definite (a band
     assembled from windows is PSD only up to the windows' error) get their eigenvalues raised to 1e-10 of their
@@ -72,22 +63,36 @@ def errors_in_variables_band(joint: BandedJoint, position: Tensor, jacobian: Ten
     r"""The blocks :math:`S_{t,d}` ``(N, w + 1, n, n)`` of the banded errors-in-variables covariance (module doc)
     for all trajectories concatenated; ``position (N,)`` is each row's index in its trajectory and
     ``jacobian (N, n, n)`` :math:`J_f` at the smoothed states (None: :math:`C_{dd}` alone). Zero where t - d
-    leaves the trajectory."""
-    xx, dx, xd, dd = (c.permute(1, 2, 0) for c in joint.cat())  # (N, w + 1, n): one value per component
-    N, L, n = dd.shape
+    leaves the trajectory. Built trajectory by trajectory in chunks of rows, so that the temporaries stay small."""
+    n, L = joint.dd[0].shape[0], joint.dd[0].shape[-1]
+    N = sum(c.shape[1] for c in joint.dd)
     if position.shape != (N,):
         raise ValueError(f"`position` must have shape ({N},); got {tuple(position.shape)}")
-    S = torch.diag_embed(dd)  # (N, w + 1, n, n)
-    if jacobian is not None:
-        if jacobian.shape != (N, n, n):
-            raise ValueError(f"`jacobian` must have shape ({N}, {n}, {n}); got {tuple(jacobian.shape)}")
-        Jt = jacobian[:, None]  # J_t
-        Jp = _shifted(jacobian, position, L - 1)  # J_{t-d}
-        S = S + torch.einsum("til,tdjl,tdl->tdij", jacobian, Jp, xx)
-        S = S - Jp.transpose(-1, -2) * dx[..., :, None]  # [i, j] = J_{t-d}[j, i] C_dx,i
-        S = S - Jt * xd[..., None, :]  # [i, j] = J_t[i, j] C_xd,j
-    valid = (torch.arange(L, device=S.device) <= position[:, None]).to(S.dtype)
-    return S * valid[..., None, None]
+    if jacobian is not None and jacobian.shape != (N, n, n):
+        raise ValueError(f"`jacobian` must have shape ({N}, {n}, {n}); got {tuple(jacobian.shape)}")
+    out = joint.dd[0].new_empty(N, L, n, n)
+    lag = torch.arange(L, device=out.device)
+    offset = 0
+    for xx, dx, xd, dd in zip(joint.xx, joint.dx, joint.xd, joint.dd):  # each (n, N_k, w + 1)
+        for a in range(0, dd.shape[1], _BAND_ROWS):
+            b = min(dd.shape[1], a + _BAND_ROWS)
+            rows = torch.arange(offset + a, offset + b, device=out.device)
+            valid = lag <= position[rows, None]  # (B, w + 1): t - d in t's trajectory
+            S = torch.diag_embed(dd[:, a:b].permute(1, 2, 0))  # (B, w + 1, n, n)
+            if jacobian is not None:
+                Cxx, Cdx, Cxd = (c[:, a:b].permute(1, 2, 0) for c in (xx, dx, xd))  # (B, w + 1, n)
+                Jt = jacobian[rows]  # J_t
+                Jp = jacobian[torch.where(valid, rows[:, None] - lag, rows[:, None])]  # J_{t-d} (B, w + 1, n, n)
+                S = S + torch.einsum("til,tdjl,tdl->tdij", Jt, Jp, Cxx)
+                S = S - Jp.transpose(-1, -2) * Cdx[..., :, None]  # [i, j] = J_{t-d}[j, i] C_dx,i
+                S = S - Jt[:, None] * Cxd[..., None, :]  # [i, j] = J_t[i, j] C_xd,j
+            out[offset + a:offset + b] = S * valid.to(S.dtype)[..., None, None]
+        offset += dd.shape[1]
+    return out
+
+
+#: rows per chunk of :func:`errors_in_variables_band`
+_BAND_ROWS = 1 << 15
 
 
 def past_blocks(band: Tensor, position: Tensor, rows: Tensor | None = None) -> tuple[Tensor, Tensor]:
