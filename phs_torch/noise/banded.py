@@ -151,23 +151,20 @@ def block_innovations(band: Tensor, position: Tensor, scale: Tensor | float = 1.
             inside = (sub_pos[local[rows]][:, None] >= lag[1:]).to(band.dtype).repeat_interleave(n, 1)  # (B, w n)
             past0 = past0 - torch.diag_embed(1 - inside)
 
-    def conditional(scale: Tensor | float, white: Tensor | float) -> tuple[Tensor, Tensor]:
-        D = scale * D0 + white * eye
-        if L == 1:
-            LD = torch.linalg.cholesky(D)
-            W0 = torch.linalg.solve_triangular(LD, eye.expand(B, n, n), upper=False)
-            return W0[:, None], 2 * LD.diagonal(dim1=-2, dim2=-1).log().sum(-1)
-        past = scale * past0 + torch.diag_embed(white * inside + (1 - inside))
-        cross = scale * cross0
-        Lp = _cholesky(past)
-        Bt = torch.cholesky_solve(cross.transpose(-1, -2), Lp).transpose(-1, -2)  # (B, n, w n)
-        D = D - Bt @ cross.transpose(-1, -2)
-        LD = _cholesky(0.5 * (D + D.transpose(-1, -2)))
+    D = scale * D0 + white * eye
+    if L == 1:
+        LD = torch.linalg.cholesky(D)
         W0 = torch.linalg.solve_triangular(LD, eye.expand(B, n, n), upper=False)
-        Wd = -(W0 @ Bt).reshape(B, n, L - 1, n).permute(0, 2, 1, 3)  # (B, w, n, n)
-        return torch.cat([W0[:, None], Wd], 1), 2 * LD.diagonal(dim1=-2, dim2=-1).log().sum(-1)
-
-    return conditional(scale, white)  # type: ignore[arg-type]
+        return W0[:, None], 2 * LD.diagonal(dim1=-2, dim2=-1).log().sum(-1)
+    past = scale * past0 + torch.diag_embed(white * inside + (1 - inside))
+    cross = scale * cross0
+    Lp = _cholesky(past)
+    Bt = torch.cholesky_solve(cross.transpose(-1, -2), Lp).transpose(-1, -2)  # (B, n, w n)
+    D = D - Bt @ cross.transpose(-1, -2)
+    LD = _cholesky(0.5 * (D + D.transpose(-1, -2)))
+    W0 = torch.linalg.solve_triangular(LD, eye.expand(B, n, n), upper=False)
+    Wd = -(W0 @ Bt).reshape(B, n, L - 1, n).permute(0, 2, 1, 3)  # (B, w, n, n)
+    return torch.cat([W0[:, None], Wd], 1), 2 * LD.diagonal(dim1=-2, dim2=-1).log().sum(-1)
 
 
 class BandedNoise(torch.nn.Module):
