@@ -40,23 +40,29 @@ def best_of(fn, repeats: int) -> tuple[float, object]:
     return best, out
 
 
-def magnet(repeats: int) -> None:
+def magnet_against_plain(identify_fn=identify):
+    """The magnet's training data and the two fits of the comparison: ``(data, identify's run, the plain exact
+    GP-PHS's run)``, each run returning its learned r (``identify_fn``: the identify to run, e.g. a module's patched
+    one)."""
     d = magnet_training_data(seed=0)
     trajs = [SimpleNamespace(t=d.t, x=d.x, u=d.u)]
     case = SimpleNamespace(make_structure=magnet_structure, n=2, entries=lambda s: {"r": s.dissipation()[1, 1]})
 
     def run_identify():
         s = magnet_structure()
-        identify(d.t, d.x, s, u=d.u)
+        identify_fn(d.t, d.x, s, u=d.u)
         return float(s.dissipation()[1, 1].detach())
+
+    return d, run_identify, lambda: generalisation.fit_plain(case, trajs).entries["r"]
+
+
+def magnet(repeats: int) -> None:
+    d, run_identify, run_plain = magnet_against_plain()
 
     def run_paper():
         model = ExactPHSModel.from_data(prepare_data(d.t, d.x, u=d.u), magnet_structure())
         fit_exact(model)
         return float(model.structure.dissipation()[1, 1].detach())
-
-    def run_plain():
-        return generalisation.fit_plain(case, trajs).entries["r"]
 
     rows = [(name, *best_of(fn, repeats)) for name, fn in
             (("identify (default for new systems)", run_identify), ("paper path", run_paper), ("plain exact GP-PHS", run_plain))]

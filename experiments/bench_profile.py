@@ -34,7 +34,6 @@ import sys
 import time
 import warnings
 from contextlib import contextmanager
-from types import SimpleNamespace
 
 import torch
 
@@ -43,7 +42,7 @@ from phs_torch.training import exact_mll_loss
 from phs_torch.systems import magnet_training_data
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import generalisation  # noqa: E402  (same folder)
+from bench_identify import magnet_against_plain  # noqa: E402
 from magnet_oscillator import magnet_structure  # noqa: E402
 
 identify_module = importlib.import_module("phs_torch.training.identify")
@@ -226,17 +225,9 @@ def clocked(fn):
 
 
 def against_plain(repeats: int) -> None:
-    d = magnet_training_data(seed=0)
-    trajs = [SimpleNamespace(t=d.t, x=d.x, u=d.u)]
-    case = SimpleNamespace(make_structure=magnet_structure, n=2, entries=lambda s: {"r": s.dissipation()[1, 1]})
-
-    def run_identify():
-        s = magnet_structure()
-        identify_module.identify(d.t, d.x, s, u=d.u)
-        return float(s.dissipation()[1, 1].detach())
-
+    _, run_identify, run_plain = magnet_against_plain(identify_module.identify)
     runs = {"identify": [clocked(run_identify) for _ in range(repeats)],
-            "plain": [clocked(lambda: generalisation.fit_plain(case, trajs).entries["r"]) for _ in range(repeats)]}
+            "plain": [clocked(run_plain) for _ in range(repeats)]}
     best = {name: (min(w for w, _, _ in rows), min(c for _, c, _ in rows), rows[0][2]) for name, rows in runs.items()}
     (w_id, c_id, r_id), (w_pl, c_pl, r_pl) = best["identify"], best["plain"]
     print(f"  identify {w_id:.3f} s wall, {c_id:.3f} s CPU (r {r_id:.6f}); plain exact GP-PHS {w_pl:.3f} s wall, "
