@@ -192,11 +192,17 @@ class PHSLightningModule(pl.LightningModule):
         # train on its predictive distribution (exact) or on stale cached factors (variational).
         self._require_model().train()
 
+    @property
+    def last_epoch_done(self) -> bool:
+        """Whether the epoch ending now is the Trainer's last (``trainer.max_epochs``; False without a bound)."""
+        trainer = self._trainer
+        return trainer is not None and trainer.max_epochs is not None and self.current_epoch + 1 >= trainer.max_epochs
+
     def refine_after_last_epoch(self) -> None:
         """With ``model.refine``: once the last epoch is done, the simulation-error refinement of the model on the
         training data (:func:`~phs_torch.lightning.refinement.run_refinement`), logged as ``refine/*``. Subclasses
         call it first in ``on_train_epoch_end`` (before the checkpoint callback writes the epoch's checkpoint)."""
-        if self.refine_settings is None or self.current_epoch + 1 < self.trainer.max_epochs:
+        if self.refine_settings is None or not self.last_epoch_done:
             return
         data = getattr(self.trainer.datamodule, "train_data", None)
         if not isinstance(data, PHSData):

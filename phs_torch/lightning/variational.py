@@ -405,12 +405,10 @@ class VariationalPHSLightningModule(PHSLightningModule):
         :attr:`bias_inflation`), then the J/R posterior of the bands (:func:`~phs_torch.training.laplace_structure`
         of the total collapsed bound over the training rows; None where there is none: a state-dependent structure,
         no learnable J/R entry, a Hessian that is not positive definite)."""
-        trainer = self._trainer
-        if (self.recipe != "robust" or self._recipe_state is None or self.banded_noise is None or trainer is None
-                or trainer.max_epochs is None or self.current_epoch + 1 < trainer.max_epochs):
+        if self.recipe != "robust" or self._recipe_state is None or self.banded_noise is None or not self.last_epoch_done:
             return
         model = self._require_model()
-        datamodule = getattr(trainer, "datamodule", None)
+        datamodule = getattr(self.trainer, "datamodule", None)
         kernel = getattr(datamodule, "hparams", {}).get("time_kernel", "matern52") if datamodule is not None else "matern52"
         if kernel in ("matern52", "matern72"):  # (the banded error model's kernels)
             self.bias_inflation = cover_smoothing_bias(model, self._recipe_state["problem"], self.banded_noise, kernel,
