@@ -128,7 +128,7 @@ def test_wrong_files_and_what_a_checkpoint_cannot_hold_are_refused(default_fit, 
     path = save_identification(default_fit, tmp_path / "ident.ckpt")
     fit_checkpoint = tmp_path / "fit.ckpt"
     checkpoint = torch.load(path, weights_only=True)
-    del checkpoint[CHECKPOINT_KEY]["identification"]  # what phs-torch fit writes
+    del checkpoint[CHECKPOINT_KEY]["identification"]  # what a fit by the paper recipe writes
     torch.save(checkpoint, fit_checkpoint)
     with pytest.raises(CheckpointError, match="holds no identification .* load_phs_checkpoint"):
         load_identification(fit_checkpoint)

@@ -15,10 +15,12 @@ from phs_torch.structure import build_structure
 from phs_torch.training import collapsed_bound, variational_elbo_loss
 from phs_torch.models import PHSPredictive
 from phs_torch.lightning import (
+    CheckpointError,
     ExactPHSLightningModule,
     PHSDataModule,
     PHSLightningModule,
     VariationalPHSLightningModule,
+    load_identification,
     load_phs_checkpoint,
 )
 
@@ -111,6 +113,24 @@ def test_the_one_recipe_in_lightning_is_identify(trained, datamodule):
     torch.testing.assert_close(module.predict_hamiltonian(x), ident.hamiltonian(x), rtol=1e-8, atol=1e-10)
     assert module.model.transform is not None and torch.equal(module.model.transform.mu, ident.standardisation.mu)
     assert module.evaluations == ident.info["evaluations"]
+
+
+def test_a_fit_of_the_one_recipe_loads_as_an_identification(trained, trained_paper, datamodule):
+    """One file format: the checkpoint of the one recipe's Lightning fit is an identification (its derivative
+    estimate, warnings, seconds and info), whose predictions are the module's bit for bit; the paper recipe's is not."""
+    module, ckpt = trained
+    loaded = load_identification(ckpt)
+    x = torch.tensor([[-2.0, 1.0], [0.5, 0.3], [2.0, -1.0]], dtype=torch.float64)
+    assert torch.equal(loaded.hamiltonian(x), module.predict_hamiltonian(x))
+    estimate = datamodule.training_data(error_model=True).estimate
+    assert torch.equal(loaded.estimate.dx, estimate.dx) and torch.equal(loaded.estimate.x_smooth, estimate.x_smooth)
+    assert loaded.warnings == module.fit_warnings and loaded.seconds > 0
+    assert loaded.info["evaluations"] == module.evaluations and loaded.info["options"]["recipe"] == "robust"
+    assert loaded.info["loss"] == pytest.approx(module.final_loss, rel=1e-12)
+    values = loaded.entry_standard_errors()
+    assert list(values) == ["R[2,2]"] and values["R[2,2]"][0] == pytest.approx(float(module.structure.dissipation()[1, 1]))
+    with pytest.raises(CheckpointError, match="holds no identification"):
+        load_identification(trained_paper[1])
 
 
 @pytest.mark.parametrize("which", ["trained", "trained_paper"])
@@ -349,6 +369,9 @@ def test_the_one_recipe_variational_in_lightning_is_identify(tmp_path):
     torch.testing.assert_close(module.structure_posterior.covariance, ident.structure_posterior().covariance,
                                rtol=1e-6, atol=0)
     assert torch.equal(loaded.structure_posterior.covariance, module.structure_posterior.covariance)
+    as_identification = load_identification(ckpt)  # (one file format: the fit is an identification too)
+    assert torch.equal(as_identification.hamiltonian(x), module.predict_hamiltonian(x))
+    assert torch.equal(as_identification.structure_posterior().covariance, module.structure_posterior.covariance)
 
 
 def test_the_one_recipe_variational_refuses_what_it_does_not_do():

@@ -14,14 +14,19 @@ of :class:`~phs_torch.models.PHSPredictive` (what the exact and the variational 
 from __future__ import annotations
 
 import functools
+import math
+import time
 from collections.abc import Callable, Mapping
+from dataclasses import fields
 from typing import Any
 
 import lightning.pytorch as pl
+import numpy as np
 import torch
 from torch import Tensor, nn
 
 from ..data import PHSData
+from ..derivatives import DerivativeEstimate
 from ..errors import ConfigError
 from ..models import hyperparameter_values
 from ..sampling import HamiltonianSamples, sample_hamiltonians
@@ -30,11 +35,14 @@ from ..training import StructurePosterior
 from .one_recipe import recipe_checks
 from .refinement import RefineSettings, run_refinement
 
-__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_KEY", "PHSLightningModule", "evaluation_step"]
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_KEY", "IDENTIFICATION_KEYS", "PHSLightningModule", "evaluation_step",
+           "plain_values"]
 
 #: the key of this package's extra state in a Lightning checkpoint
 CHECKPOINT_KEY = "phs_torch"
 CHECKPOINT_FORMAT = 1
+#: the entries of a checkpoint's identification record (the one recipe's fits; :mod:`.identification` reads it)
+IDENTIFICATION_KEYS = ("estimate", "warnings", "seconds", "info")
 
 
 def evaluation_step(step: Callable[..., Any]) -> Callable[..., Any]:
@@ -77,6 +85,12 @@ class PHSLightningModule(pl.LightningModule):
         # the J/R posterior of the bands (Laplace), kept in the checkpoint where it was computed with the fit (a
         # variational model's needs its fit's bound, which a checkpoint does not hold)
         self.structure_posterior: StructurePosterior | None = None
+        # the one recipe's identification record: its derivative estimate, seconds and info (the checkpoint keeps them
+        # with the warnings, so that phs_torch.load_identification reads every fit of the one recipe)
+        self.derivative_estimate: DerivativeEstimate | None = None
+        self.fit_seconds: float | None = None
+        self.fit_info: dict[str, Any] = {}
+        self._fit_began: float | None = None
 
     # ------------------------------------------------------------------ subclass API
     def build_model(self, data: PHSData) -> nn.Module:
@@ -153,7 +167,9 @@ class PHSLightningModule(pl.LightningModule):
             raise TypeError(f"`data` must be a PHSData (from phs_torch.prepare_data); got {type(data).__name__}")
         self.check_data_dimensions(data.x.shape[1], 0 if data.u is None else data.u.shape[1])
         self.input_range = None if data.u is None else {"low": data.u.amin(0).tolist(), "high": data.u.amax(0).tolist()}
+        self._fit_began = time.perf_counter()
         self.model = self.build_model(data)
+        self.derivative_estimate = data.estimate if self.recipe == "robust" else None
 
     def setup(self, stage: str) -> None:
         if self.model is not None:
@@ -191,6 +207,9 @@ class PHSLightningModule(pl.LightningModule):
         # Lightning keeps each submodule's train/eval mode as it finds it; a GP in eval mode would
         # train on its predictive distribution (exact) or on stale cached factors (variational).
         self._require_model().train()
+        if self.fit_seconds is not None:  # training goes on from a checkpoint: its seconds and counts are this run's
+            self._fit_began, self.fit_seconds = time.perf_counter() - self.fit_seconds, None
+            self.fit_info = {k: v for k, v in self.fit_info.items() if k not in ("evaluations", "loss")}
 
     @property
     def last_epoch_done(self) -> bool:
@@ -225,6 +244,27 @@ class PHSLightningModule(pl.LightningModule):
             checkpoint[CHECKPOINT_KEY]["refinement"] = dict(self.refinement)
         if self.structure_posterior is not None:
             checkpoint[CHECKPOINT_KEY]["structure_posterior"] = self.structure_posterior.to_dict()
+        record = self.identification_record()
+        if record is not None:
+            checkpoint[CHECKPOINT_KEY]["identification"] = record
+
+    def identification_record(self) -> dict[str, Any] | None:
+        """The checkpoint's identification record of a fit by the one recipe (None for the paper recipe, or without
+        the derivative estimate): ``estimate`` (the :class:`~phs_torch.derivatives.DerivativeEstimate`'s fields),
+        ``warnings``, ``seconds`` (since the model was built) and ``info`` (the recipe's settings as
+        ``options``, the inputs' range, the fit's evaluations and loss; what :attr:`fit_info` holds replaces
+        them, e.g. an identification's own ``info``)."""
+        if self.recipe != "robust" or self.derivative_estimate is None:
+            return None
+        seconds = self.fit_seconds
+        if seconds is None:
+            seconds = 0.0 if self._fit_began is None else time.perf_counter() - self._fit_began
+        record = self.fit_record()
+        info = {"options": {k: v for k, v in self.hparams.items() if k != "structure"}, "input_range": self.input_range,
+                "evaluations": record.get("evaluations"), "loss": record.get("loss"), **self.fit_info}
+        estimate = self.derivative_estimate
+        return {"estimate": {f.name: plain_values(getattr(estimate, f.name)) for f in fields(DerivativeEstimate)},
+                "warnings": [str(w) for w in self.fit_warnings], "seconds": float(seconds), "info": plain_values(info)}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         payload = checkpoint.get(CHECKPOINT_KEY)
@@ -238,11 +278,37 @@ class PHSLightningModule(pl.LightningModule):
         self._pending_initial_fit = None  # the checkpoint's state replaces any initial fit
         self.refinement = payload.get("refinement")
         self.restore_model(payload)
+        self._restore_identification(payload.get("identification"))
         record = payload.get("structure_posterior")
         try:
             self.structure_posterior = None if record is None else StructurePosterior.from_dict(record, self.model.structure)
         except (KeyError, TypeError, ValueError) as err:
             raise ConfigError(f"its J/R posterior (structure_posterior): {err}") from None
+
+    def _restore_identification(self, record: Any) -> None:
+        """The identification record of a checkpoint back on the module (kept when it is saved again)."""
+        if record is None:
+            return
+        if not isinstance(record, dict) or set(record) != set(IDENTIFICATION_KEYS):
+            found = sorted(map(str, record)) if isinstance(record, dict) else type(record).__name__
+            raise ConfigError(f"its identification entry must hold {', '.join(IDENTIFICATION_KEYS)}; found {found}")
+        names = tuple(f.name for f in fields(DerivativeEstimate))
+        if not isinstance(record["estimate"], dict) or set(record["estimate"]) - set(names):
+            found = sorted(record["estimate"]) if isinstance(record["estimate"], dict) else type(record["estimate"]).__name__
+            raise ConfigError(f"its identification entry: its estimate must be a dict of {', '.join(names)}; found {found}")
+        if not isinstance(record["seconds"], (int, float)) or not math.isfinite(record["seconds"]):
+            raise ConfigError(f"its identification entry: its seconds must be a number; found {record['seconds']!r}")
+        if not isinstance(record["warnings"], list) or not all(isinstance(w, str) for w in record["warnings"]):
+            raise ConfigError("its identification entry: its warnings must be a list of strings")
+        if not isinstance(record["info"], dict):
+            raise ConfigError("its identification entry: its info must be a dict")
+        try:
+            self.derivative_estimate = DerivativeEstimate(**record["estimate"])
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"its identification entry: its derivative estimate: {err}") from None
+        self.fit_warnings = list(record["warnings"])
+        self.fit_seconds = float(record["seconds"])
+        self.fit_info = dict(record["info"])  # (its options and input range are the module's own again)
 
     # ------------------------------------------------------------------ shared prediction interface
     def _eval_model(self) -> Any:
@@ -312,3 +378,23 @@ class PHSLightningModule(pl.LightningModule):
         mean, var = self.predict_derivative(batch["x"], u, return_var=True)
         H, H_var = self.predict_hamiltonian(batch["x"], return_var=True)
         return {"x": batch["x"], "dx_mean": mean, "dx_var": var, "H_mean": H, "H_var": H_var}
+
+
+def plain_values(value: Any, lists: bool = False) -> Any:
+    """``value`` with only numbers, strings, bools, None, lists, dicts and tensors (what ``torch.load(weights_only=True)``
+    reads back): tensors detached onto the CPU (``lists``: as lists), numpy scalars and arrays as numbers and lists,
+    tuples as lists, anything else as its ``repr``."""
+    if type(value) in (bool, int, float, str) or value is None:
+        return value
+    if isinstance(value, Tensor):
+        return value.detach().cpu().tolist() if lists else value.detach().cpu().clone()
+    if isinstance(value, (np.generic, np.ndarray)):
+        return value.tolist()
+    for kind in (bool, int, float, str):  # subclasses (an IntEnum, say) as the plain type
+        if isinstance(value, kind):
+            return kind(value)
+    if isinstance(value, (list, tuple)):
+        return [plain_values(v, lists) for v in value]
+    if isinstance(value, dict):
+        return {str(k): plain_values(v, lists) for k, v in value.items()}
+    return repr(value)

@@ -5,12 +5,14 @@
 :class:`~phs_torch.lightning.VariationalPHSLightningModule` for a variational one, ``recipe: robust``): the module's
 hyperparameters (the structure spec and the recipe's settings among them), its ``state_dict`` (the model with its
 units transform and the learned J/R/G entries), the model's training payload (an exact model's data and its
-errors-in-variables covariance by trajectory blocks) -- plus an ``identification`` entry: the derivative estimate,
-the warnings, the seconds and the fit's ``info``, and the J/R posterior of the bands (its Laplace approximation,
+errors-in-variables covariance by trajectory blocks) and the ``identification`` entry that every fit by the one
+recipe keeps (:meth:`~phs_torch.lightning.PHSLightningModule.identification_record`: the derivative estimate, the
+warnings, the seconds and the fit's ``info``), and the J/R posterior of the bands (its Laplace approximation,
 :func:`~phs_torch.training.laplace_structure`) where it was computed, always for a variational model, whose
 needs the fit's bound. So ``phs-torch rollout``, ``simulate`` and ``compose`` and
 :func:`~phs_torch.lightning.load_phs_checkpoint` read it like any fit's checkpoint, and :func:`load_identification`
-rebuilds the identification: its predictions equal the saved one's bit for bit (``tests/test_identify_storage.py``).
+rebuilds the identification from it or from a ``phs-torch fit`` checkpoint of the one recipe: its predictions equal
+the saved one's bit for bit (``tests/test_identify_storage.py``).
 
 The file holds tensors, numbers and strings only (read with ``torch.load(weights_only=True)``). Its structure is
 stored as a spec (:func:`~phs_torch.structure.structure_spec`), so a structure a spec cannot describe (a
@@ -20,23 +22,19 @@ model with ``torch.save(ident.model.state_dict(), ...)`` and rebuild it in code.
 
 from __future__ import annotations
 
-import math
-from dataclasses import fields
 from pathlib import Path
 from typing import Any, get_args
 
 import lightning
-import numpy as np
 import torch
 from torch import Tensor
 
-from ..derivatives import DerivativeEstimate
 from ..errors import ConfigError
 from ..kernels.closed_form import RadialKind, radial_kind
 from ..models import ExactPHSModel
 from ..structure import PHSStructure, build_structure, structure_spec
 from ..training import Identification
-from .base import CHECKPOINT_KEY, PHSLightningModule
+from .base import CHECKPOINT_KEY, PHSLightningModule, plain_values
 from .checkpoint import CheckpointError, load_phs_checkpoint, read_checkpoint
 from .exact import ExactPHSLightningModule
 from .variational import VariationalPHSLightningModule
@@ -74,7 +72,7 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
     if mean is not None and mean.spec() is None:
         raise ValueError("`ident`: its prior mean of H (hamiltonian_mean) is a function of your own, which a checkpoint "
                          "cannot store; keep the model with torch.save(ident.model.state_dict(), ...)")
-    spec = _plain(structure_spec_of(ident.structure) if structure_spec is None else structure_spec, lists=True)
+    spec = plain_values(structure_spec_of(ident.structure) if structure_spec is None else structure_spec, lists=True)
     _check_spec(spec, ident.structure)
     exact = isinstance(model, ExactPHSModel)
     cls = ExactPHSLightningModule if exact else VariationalPHSLightningModule
@@ -85,8 +83,9 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
         hparams.update(num_inducing=model.num_inducing, fit_mode="collapsed", learn_inducing_locations=False)
     module = cls(**hparams)
     module.model = model
-    module.fit_warnings = list(ident.warnings)
     module.input_range = ident.info.get("input_range")
+    module.derivative_estimate = ident.estimate
+    module.fit_warnings, module.fit_seconds, module.fit_info = list(ident.warnings), float(ident.seconds), dict(ident.info)
     if not exact:
         module.num_data = ident.estimate.x_smooth.shape[0]
     module.structure_posterior = _posterior_to_keep(ident, exact)
@@ -97,18 +96,12 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
     }
     if source is not None:
         data = {"path": None, "source": source, "source_options": {}} if isinstance(source, str) else dict(source)
-        checkpoint["datamodule_hyper_parameters"] = _plain(data)
+        checkpoint["datamodule_hyper_parameters"] = plain_values(data)
     module.on_save_checkpoint(checkpoint)
     payload = checkpoint[CHECKPOINT_KEY]
     for key, value in payload.items():
         if isinstance(value, Tensor):
             payload[key] = value.detach().cpu()
-    payload["identification"] = {
-        "estimate": {f.name: _cpu(getattr(ident.estimate, f.name)) for f in fields(DerivativeEstimate)},
-        "warnings": [str(w) for w in ident.warnings],
-        "seconds": float(ident.seconds),
-        "info": _plain(ident.info),
-    }
     path = Path(path)
     torch.save(checkpoint, path)
     return path
@@ -124,9 +117,10 @@ def structure_spec_of(structure: PHSStructure) -> dict[str, Any]:
 
 
 def load_identification(path: str | Path, *, map_location: str | torch.device | None = None) -> Identification:
-    """The :class:`~phs_torch.training.Identification` saved in ``path`` by :func:`save_identification` (a checkpoint
-    of ``phs-torch fit`` holds no identification: :func:`~phs_torch.lightning.load_phs_checkpoint` reads it), on the
-    device ``map_location`` (default: CPU). Errors (:class:`~phs_torch.lightning.CheckpointError`) name the file and
+    """The :class:`~phs_torch.training.Identification` in ``path``: a checkpoint of :func:`save_identification` or
+    of any fit by the one recipe (``phs-torch fit``, ``recipe: robust``; a fit by the paper recipe holds no
+    identification: :func:`~phs_torch.lightning.load_phs_checkpoint` reads it), on the device ``map_location``
+    (default: CPU). Errors (:class:`~phs_torch.lightning.CheckpointError`) name the file and
     what is wrong with it."""
     device = torch.device("cpu")
     if map_location is not None:
@@ -134,19 +128,14 @@ def load_identification(path: str | Path, *, map_location: str | torch.device | 
             device = torch.device(map_location)
         except (RuntimeError, TypeError) as err:
             raise ValueError(f"`map_location` must name a torch device (e.g. 'cpu', 'cuda:0'); got {map_location!r}") from err
-    record = read_checkpoint(path)[CHECKPOINT_KEY].get("identification")
-    if not isinstance(record, dict):
-        raise CheckpointError(f"{path} holds no identification (a checkpoint of phs-torch fit: load it with "
+    if not isinstance(read_checkpoint(path)[CHECKPOINT_KEY].get("identification"), dict):
+        raise CheckpointError(f"{path} holds no identification (a checkpoint of the paper recipe: load it with "
                               "load_phs_checkpoint)")
-    _check_record(record, path)
-    module: PHSLightningModule = load_phs_checkpoint(path, map_location=device)
+    module: PHSLightningModule = load_phs_checkpoint(path, map_location=device)  # (it checks the record too)
     model = module.model
-    try:
-        estimate = DerivativeEstimate(**record["estimate"]).to(device)
-    except (TypeError, ValueError) as err:
-        raise CheckpointError(f"{path} is a damaged identification file: its derivative estimate: {err}") from None
-    ident = Identification(model, model.data_structure, model.transform, estimate, list(record["warnings"]),
-                           float(record["seconds"]), dict(record["info"]))
+    estimate = module.derivative_estimate.to(device)
+    ident = Identification(model, model.data_structure, model.transform, estimate, list(module.fit_warnings),
+                           float(module.fit_seconds), dict(module.fit_info))
     ident._posterior = module.structure_posterior  # (a variational model's: the one its fit's bound gave)
     return ident
 
@@ -163,25 +152,6 @@ def _posterior_to_keep(ident: Identification, exact: bool) -> Any:
         return None
 
 
-def _check_record(record: dict[str, Any], path: str | Path) -> None:
-    def damaged(what: str) -> CheckpointError:
-        return CheckpointError(f"{path} is a damaged identification file: {what}")
-
-    keys = ("estimate", "warnings", "seconds", "info")
-    if set(record) != set(keys):
-        raise damaged(f"its identification entry must hold {', '.join(keys)}; found {sorted(map(str, record))}")
-    names = tuple(f.name for f in fields(DerivativeEstimate))
-    if not isinstance(record["estimate"], dict) or set(record["estimate"]) - set(names):
-        found = sorted(record["estimate"]) if isinstance(record["estimate"], dict) else type(record["estimate"]).__name__
-        raise damaged(f"its estimate must be a dict of {', '.join(names)}; found {found}")
-    if not isinstance(record["seconds"], (int, float)) or not math.isfinite(record["seconds"]):
-        raise damaged(f"its seconds must be a number; found {record['seconds']!r}")
-    if not isinstance(record["warnings"], list) or not all(isinstance(w, str) for w in record["warnings"]):
-        raise damaged("its warnings must be a list of strings")
-    if not isinstance(record["info"], dict):
-        raise damaged("its info must be a dict")
-
-
 def _check_spec(spec: dict[str, Any], structure: PHSStructure) -> None:
     try:
         built = build_structure(spec)
@@ -194,32 +164,3 @@ def _check_spec(spec: dict[str, Any], structure: PHSStructure) -> None:
     if not same:
         raise ValueError("`structure_spec` does not describe the identified structure (a different n, m, fixed value "
                          "or set of learnable entries)")
-
-
-def _cpu(value: Any) -> Any:
-    if isinstance(value, Tensor):
-        return value.detach().cpu().clone()
-    if isinstance(value, list):
-        return [_cpu(v) for v in value]
-    if isinstance(value, dict):
-        return {k: _cpu(v) for k, v in value.items()}
-    return value
-
-
-def _plain(value: Any, lists: bool = False) -> Any:
-    """``value`` with only numbers, strings, bools, None, lists, dicts and tensors (what ``weights_only`` reads
-    back; numpy scalars and arrays become numbers and lists; ``lists``: tensors too)."""
-    if type(value) in (bool, int, float, str) or value is None:
-        return value
-    if isinstance(value, (np.generic, np.ndarray)):
-        return value.tolist()
-    if isinstance(value, Tensor):
-        return value.detach().cpu().tolist() if lists else value.detach().cpu().clone()
-    for kind in (bool, int, float, str):  # subclasses (an IntEnum, say) as the plain type
-        if isinstance(value, kind):
-            return kind(value)
-    if isinstance(value, (list, tuple)):
-        return [_plain(v, lists) for v in value]
-    if isinstance(value, dict):
-        return {str(k): _plain(v, lists) for k, v in value.items()}
-    return repr(value)
