@@ -115,6 +115,44 @@ def test_the_one_recipe_in_lightning_is_identify(trained, datamodule):
     assert module.evaluations == ident.info["evaluations"]
 
 
+@pytest.mark.parametrize("levers", [{"basis_degree": 4, "learn_basis_variance": True},
+                                    {"noise_scale": "learned", "iterate": False}], ids=["basis", "noise_scale"])
+def test_the_levers_of_identify_in_lightning_are_identify(levers, datamodule, tmp_path):
+    """identify()'s levers as module hyperparameters: the same parameters and predictions (1e-8 relative), and a
+    checkpoint that predicts bit for bit (a basis fit's model conditioned on its weights' posterior)."""
+    module = ExactPHSLightningModule(MAGNET, **levers)
+    t = trainer(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t.fit(module, datamodule=datamodule)
+        tr = datamodule.trajectories
+        ident = identify(torch.as_tensor(tr.t[0]), torch.as_tensor(tr.x[0]), build_structure(MAGNET),
+                         torch.as_tensor(tr.u[0]), **levers)
+    ours, theirs = dict(module.model.named_parameters()), dict(ident.model.named_parameters())
+    assert ours.keys() == theirs.keys()
+    for name, p in theirs.items():
+        torch.testing.assert_close(ours[name], p, rtol=1e-8, atol=1e-12, msg=name)
+    x = torch.tensor([[-2.0, 1.0], [0.5, 0.3], [4.0, -3.0]], dtype=torch.float64)
+    torch.testing.assert_close(module.predict_hamiltonian(x), ident.hamiltonian(x), rtol=1e-8, atol=1e-10)
+    if "basis_degree" in levers:
+        assert module.model.hamiltonian_mean is not None and not hasattr(module.model, "basis_prior")
+        assert module.fit_info["basis_variances"] == pytest.approx(ident.info["basis_variances"], rel=1e-8)
+    ckpt = tmp_path / "levers.ckpt"
+    t.save_checkpoint(ckpt)
+    assert torch.equal(load_phs_checkpoint(ckpt).predict_hamiltonian(x), module.predict_hamiltonian(x))
+
+
+def test_the_levers_of_identify_are_checked_by_name():
+    with pytest.raises(ConfigError, match="model.basis_degree: must be null or an int >= 1; got 0"):
+        ExactPHSLightningModule(MAGNET, basis_degree=0)
+    with pytest.raises(ConfigError, match="model.noise_scale: must be 'fixed' or 'learned'; got 'auto'"):
+        ExactPHSLightningModule(MAGNET, noise_scale="auto")
+    with pytest.raises(ConfigError, match="model.basis_variance: must be a positive number"):
+        ExactPHSLightningModule(MAGNET, basis_degree=2, basis_variance=-1.0)
+    with pytest.raises(ConfigError, match="model.basis_degree: a lever of the one recipe; it needs model.recipe: robust"):
+        ExactPHSLightningModule(MAGNET, recipe="paper", basis_degree=2)
+
+
 def test_a_fit_of_the_one_recipe_loads_as_an_identification(trained, trained_paper, datamodule):
     """One file format: the checkpoint of the one recipe's Lightning fit is an identification (its derivative
     estimate, warnings, seconds and info), whose predictions are the module's bit for bit; the paper recipe's is not."""

@@ -38,7 +38,12 @@ from ..data import PHSData
 from ..errors import ConfigError
 from ..models import ExactPHSModel
 from ..training import (
+    BasisPrior,
+    attach_basis_prior,
+    basis_marginal_loss,
+    basis_prior,
     coarse_fit,
+    condition_on_basis,
     entry_values,
     exact_mll_loss,
     hamiltonian_base_kernel,
@@ -48,7 +53,7 @@ from ..training import (
     recipe_model,
 )
 from .base import PHSLightningModule
-from .one_recipe import check_recipe_settings, recipe_problem
+from .one_recipe import check_exact_levers, check_recipe_settings, recipe_problem
 from .refinement import refine_settings
 from .progress import EvaluationBar
 
@@ -78,6 +83,11 @@ class ExactPHSLightningModule(PHSLightningModule):
             paper recipe), e.g. ``{window_length: 32, steps: 60}``; None: none.
         hamiltonian_kernel: the GP prior's kernel of H in the robust recipe, ``"se"`` (default) or ``"matern52"``
             (:func:`~phs_torch.training.identify`).
+        noise_scale, iterate, basis_degree, basis_variance, learn_basis_variance: the robust recipe's levers of
+            :func:`~phs_torch.training.identify` (the error model's covariance fixed or times a learned scale; the
+            noise's Jacobian from the first fit or the pre-fit; a polynomial basis of that degree in H with its
+            weights marginalised, :mod:`~phs_torch.training.basis`, conditioned on after the last epoch, so a fit
+            with it must end by ``trainer.max_epochs``).
     """
 
     model: ExactPHSModel | None
@@ -100,9 +110,15 @@ class ExactPHSLightningModule(PHSLightningModule):
         disagreement: float = 3.0,
         refine: dict[str, Any] | None = None,
         hamiltonian_kernel: Literal["se", "matern52"] = "se",
+        noise_scale: Literal["fixed", "learned"] = "fixed",
+        iterate: bool = True,
+        basis_degree: int | None = None,
+        basis_variance: float = 1e4,
+        learn_basis_variance: bool = False,
     ) -> None:
         super().__init__(structure)
         check_recipe_settings(recipe, start, noise, coarse_points, hamiltonian_kernel)
+        check_exact_levers(recipe, noise_scale, iterate, basis_degree, basis_variance, learn_basis_variance)
         if max_iter < 1:
             raise ConfigError(f"model.max_iter: must be a positive int; got {max_iter}")
         if lr <= 0:
@@ -112,6 +128,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         self.automatic_optimization = False  # one L-BFGS step per epoch, driven by training_step
         self.evaluations = 0  # loss evaluations in this process: the first fit's and the training steps'
         self.first_fit_evaluations = 0
+        self.basis_prior: BasisPrior | None = None  # with basis_degree: until the model is conditioned on it
 
     @property
     def needs_error_model(self) -> bool:
@@ -131,7 +148,11 @@ class ExactPHSLightningModule(PHSLightningModule):
                                          start=hp.start)
         self._recipe_state = {"problem": problem, "jacobian": prefit.jacobian, "prefit": entry_values(structure)}
         self.fit_warnings = list(prefit.warnings)
-        return recipe_model(problem, structure, prefit.jacobian, hamiltonian_kernel=hp.hamiltonian_kernel)
+        model = recipe_model(problem, structure, prefit.jacobian, hamiltonian_kernel=hp.hamiltonian_kernel,
+                             noise_scale=hp.noise_scale)
+        self.basis_prior = basis_prior(problem, hp.basis_degree, hp.basis_variance, hp.learn_basis_variance)
+        attach_basis_prior(model, self.basis_prior)
+        return model
 
     def initial_fit(self, data: PHSData) -> None:
         """The robust recipe's first fit on a thinned subset: its values start the training steps, its vector
@@ -142,7 +163,9 @@ class ExactPHSLightningModule(PHSLightningModule):
         problem = recipe["problem"]
         state, jacobian, evaluations = coarse_fit(problem, model.data_structure, recipe["jacobian"],
                                                   coarse_points=hp.coarse_points, max_iter=hp.max_iter,
-                                                  tolerance=hp.tolerance, hamiltonian_kernel=hp.hamiltonian_kernel)
+                                                  tolerance=hp.tolerance, hamiltonian_kernel=hp.hamiltonian_kernel,
+                                                  noise_scale=hp.noise_scale, prior=self.basis_prior,
+                                                  iterate=hp.iterate)
         model.likelihood.set_covariance(problem.noise_covariance(jacobian))
         model.load_state_dict(state, strict=False)
         self.evaluations += evaluations
@@ -168,6 +191,7 @@ class ExactPHSLightningModule(PHSLightningModule):
             model.to(next(self.model.parameters()))
         self.model = model
         self._recipe_state = None
+        self.basis_prior = None  # (a fit with a basis saves the model conditioned on it)
 
     # ------------------------------------------------------------------ training
     def setup(self, stage: str) -> None:
@@ -177,6 +201,21 @@ class ExactPHSLightningModule(PHSLightningModule):
                 "ExactPHSLightningModule trains full-batch: with several devices every process holds and solves the "
                 "whole problem (no speed-up). Use one device, or the variational model for data-parallel training."
             )
+
+    def on_fit_start(self) -> None:
+        if self.hparams.basis_degree is not None and self._trainer is not None:
+            if self.trainer.max_epochs is None or self.trainer.max_epochs < 1 or self.trainer.max_steps != -1:
+                raise ConfigError("model.basis_degree: the model is conditioned on the basis after the last epoch, so "
+                                  f"the fit must end by trainer.max_epochs (a positive int; got {self.trainer.max_epochs!r}) "
+                                  f"with trainer.max_steps unset (got {self.trainer.max_steps!r})")
+            if self.basis_prior is None:
+                raise ConfigError("model.basis_degree: this checkpoint's model is already conditioned on its basis: its "
+                                  "fit is finished and cannot be trained further")
+        super().on_fit_start()
+
+    def _objective(self, model: ExactPHSModel) -> Tensor:
+        """The training loss: the exact marginal likelihood's, or with a basis prior that of the basis's."""
+        return exact_mll_loss(model) if self.basis_prior is None else basis_marginal_loss(model, self.basis_prior)
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         hp = self.hparams
@@ -206,7 +245,7 @@ class ExactPHSLightningModule(PHSLightningModule):
             self.evaluations += 1
             bar.update(float(loss.detach()))
 
-        closure = marginal_closure(model, optimizer.zero_grad, self.manual_backward, exact_mll_loss, record)
+        closure = marginal_closure(model, optimizer.zero_grad, self.manual_backward, self._objective, record)
         try:
             loss = optimizer.step(closure=closure)
         finally:
@@ -219,8 +258,13 @@ class ExactPHSLightningModule(PHSLightningModule):
         self.refine_after_last_epoch()
         model = self._require_model()
         with torch.no_grad():
-            loss = float(exact_mll_loss(model))
+            loss = float(self._objective(model))
         self.final_loss = loss
+        if self.basis_prior is not None and self.last_epoch_done:  # (before the checkpoint callback writes)
+            self.fit_info["basis_variances"] = self.basis_prior.variances().detach().tolist()
+            condition_on_basis(model, self.basis_prior)
+            del model.basis_prior  # the fitted variances live on in the weights' posterior covariance
+            self.basis_prior = None
         values = {"train/loss": loss, "train/evaluations": float(self.evaluations), **self.learned_values()}
         self.log_dict({k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}, sync_dist=True)
         self.log("loss", torch.tensor(loss, dtype=torch.float64), prog_bar=True, logger=False, sync_dist=True)

@@ -23,7 +23,7 @@ from ..training import (
     start_entries,
 )
 
-__all__ = ["check_recipe_settings", "recipe_checks", "recipe_problem"]
+__all__ = ["check_exact_levers", "check_recipe_settings", "recipe_checks", "recipe_problem"]
 
 
 def check_recipe_settings(recipe: str, start: str, noise: str, coarse_points: int, hamiltonian_kernel: str = "se") -> None:
@@ -41,6 +41,26 @@ def check_recipe_settings(recipe: str, start: str, noise: str, coarse_points: in
     if hamiltonian_kernel != "se" and recipe != "robust":
         raise ConfigError("model.hamiltonian_kernel: the paper recipe's prior on H is the SE kernel; "
                           "'matern52' needs model.recipe: robust")
+
+
+def check_exact_levers(recipe: str, noise_scale: str, iterate: bool, basis_degree: int | None, basis_variance: float,
+                       learn_basis_variance: bool) -> None:
+    """The exact module's levers of the one recipe (:func:`~phs_torch.training.identify`'s ``noise_scale``,
+    ``iterate`` and basis prior), refused with a :class:`~phs_torch.errors.ConfigError` naming the setting; each
+    needs ``recipe: robust`` when it is not its default."""
+    if noise_scale not in ("fixed", "learned"):
+        raise ConfigError(f"model.noise_scale: must be 'fixed' or 'learned'; got {noise_scale!r}")
+    if not isinstance(iterate, bool):
+        raise ConfigError(f"model.iterate: must be true or false; got {iterate!r}")
+    if basis_degree is not None and (isinstance(basis_degree, bool) or not isinstance(basis_degree, int) or basis_degree < 1):
+        raise ConfigError(f"model.basis_degree: must be null or an int >= 1; got {basis_degree!r}")
+    if isinstance(basis_variance, bool) or not isinstance(basis_variance, (int, float)) or not 0 < basis_variance < float("inf"):
+        raise ConfigError(f"model.basis_variance: must be a positive number; got {basis_variance!r}")
+    changed = [name for name, value, default in (("noise_scale", noise_scale, "fixed"), ("iterate", iterate, True),
+                                                 ("basis_degree", basis_degree, None),
+                                                 ("learn_basis_variance", learn_basis_variance, False)) if value != default]
+    if changed and recipe != "robust":
+        raise ConfigError(f"model.{changed[0]}: a lever of the one recipe; it needs model.recipe: robust")
 
 
 def recipe_problem(data: PHSData, structure: PHSStructure, *, noise: str, degree: int, warn_rel_std: float,

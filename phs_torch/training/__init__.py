@@ -27,6 +27,8 @@ from .prefit import PrefitResult, prefit_start, prefit_structure, structure_para
 from .recipe import (
     NOISE_MODELS,
     RecipeProblem,
+    attach_basis_prior,
+    basis_prior,
     coarse_fit,
     entry_disagreements,
     entry_values,
@@ -57,7 +59,9 @@ __all__ = [
     "StructurePosterior",
     "VariationalDefaults",
     "VariationalFitResult",
+    "attach_basis_prior",
     "basis_design",
+    "basis_prior",
     "basis_marginal_loss",
     "best_of_starts",
     "boundary_messages",

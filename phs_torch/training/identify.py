@@ -32,11 +32,11 @@ from ..derivatives import TIME_KERNELS, TimeKernel, estimate_derivatives_matern,
 from ..kernels import RadialKind
 from torch.utils.data import TensorDataset
 
-from ..models import PolynomialBasis, VariationalPHSModel
+from ..models import VariationalPHSModel
 from ..noise import BandedNoise
 from ..structure import PHSStructure
 from ..validation import check_int, check_positive
-from .basis import BasisPrior, condition_on_basis
+from .basis import condition_on_basis
 from .bounds import warn_at_bounds
 from .collapsed import collapsed_bound, fit_collapsed, set_optimal_variational_distribution
 from .exact import fit_exact
@@ -47,6 +47,7 @@ from .recipe import (
     NoiseModel,
     RecipeProblem,
     attach_basis_prior,
+    basis_prior,
     coarse_fit,
     entry_disagreements,
     entry_values,
@@ -179,10 +180,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         prefit_values = entry_values(structure)
         prefit_state = copy.deepcopy(structure.state_dict())
         done(f"start of the learnable entries: {'polynomial-H pre-fit' if start == 'prefit' else 'as given'}")
-        X = problem.X
-        prior = None
-        if basis_degree is not None:
-            prior = BasisPrior(PolynomialBasis(X.mean(0), X.std(0), basis_degree).to(X.device), basis_variance, learn_basis_variance)
+        prior = basis_prior(problem, basis_degree, basis_variance, learn_basis_variance)
         options = dict(noise_scale=noise_scale, hamiltonian_kernel=hamiltonian_kernel, hamiltonian_mean=hamiltonian_mean)
         state, jacobian, evaluations = coarse_fit(problem, structure, prefit.jacobian, coarse_points=coarse_points,
                                                   max_iter=max_iter, tolerance=tolerance, prior=prior, iterate=iterate,

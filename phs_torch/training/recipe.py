@@ -33,7 +33,7 @@ from torch import Tensor
 
 from ..derivatives import DEFAULT_BAND, BandedJoint, DerivativeEstimate, TimeGPJoint
 from ..kernels import RadialKind
-from ..models import ExactPHSModel, VariationalPHSModel, select_inducing_points
+from ..models import ExactPHSModel, PolynomialBasis, VariationalPHSModel, select_inducing_points
 from ..noise import (
     BandedNoise,
     DenseNoiseGaussianLikelihood,
@@ -46,7 +46,7 @@ from .basis import BasisPrior, basis_marginal_loss, condition_on_basis
 from .exact import fit_exact
 from .prefit import PrefitResult, field_jacobian, prefit_structure, structure_parameters
 
-__all__ = ["NOISE_MODELS", "NoiseModel", "RecipeProblem", "attach_basis_prior", "coarse_fit", "entry_disagreements", "entry_values",
+__all__ = ["NOISE_MODELS", "NoiseModel", "RecipeProblem", "attach_basis_prior", "basis_prior", "coarse_fit", "entry_disagreements", "entry_values",
            "hamiltonian_base_kernel", "recipe_model", "standardised_problem", "start_entries", "start_hyperparameters", "variational_recipe_model"]
 
 NoiseModel = Literal["errors_in_variables", "derivatives", "diagonal"]
@@ -253,6 +253,16 @@ def coarse_fit(problem: RecipeProblem, structure: PHSStructure, jacobian: Tensor
             condition_on_basis(first, prior)
         jacobian = field_jacobian(first._model_drift, problem.X)
     return state, jacobian, evaluations
+
+
+def basis_prior(problem: RecipeProblem, degree: int | None, variance: float = 1e4, learn: bool = False) -> BasisPrior | None:
+    """The polynomial basis prior of H of degree ``degree`` on the standardised states of ``problem`` (centred and
+    scaled by their mean and std; :class:`~phs_torch.training.basis.BasisPrior` with the weights' prior
+    ``variance``, learned with ``learn``); None without a degree."""
+    if degree is None:
+        return None
+    X = problem.X
+    return BasisPrior(PolynomialBasis(X.mean(0), X.std(0), degree).to(X.device), variance, learn)
 
 
 def attach_basis_prior(model: ExactPHSModel, prior: BasisPrior | None) -> Callable[[ExactPHSModel], Tensor] | None:
