@@ -4,7 +4,7 @@
 #   phs-torch compose --config composite_motor_load.yaml --out motor_load.npz
 #
 # Both parts are known here, so the config runs as it is; a learned part is a checkpoint instead, e.g.
-#   - {name: load, checkpoint: load.ckpt, ports: [drive]}        # written by phs-torch identify or phs-torch fit
+#   - {name: load, checkpoint: load.ckpt, ports: [drive]}        # written by phs-torch fit or save_identification
 # The composite's state stacks the parts' states (motor.x0, motor.x1, load.x0, load.x1); its inputs are the
 # ports left free (motor.voltage), in the parts' order.
 parts:

@@ -28,19 +28,29 @@ def _help(args, capsys) -> str:
 def test_main_help_lists_every_subcommand(capsys):
     text = _help(["--help"], capsys)
     assert _help([], capsys) == text
-    for name in ("fit", "validate", "test", "predict", "identify", "rollout", "simulate", "compose"):
+    for name in ("fit", "validate", "test", "predict", "rollout", "simulate", "compose"):
         assert re.search(rf"^  {name} +\S", text, re.M), name
-    assert list(COMMANDS) == ["fit", "validate", "test", "predict", "identify", "rollout", "simulate", "compose"]
+    assert list(COMMANDS) == ["fit", "validate", "test", "predict", "rollout", "simulate", "compose"]
 
 
-def test_identify_help_names_every_identify_option(capsys):
-    from phs_torch.cli.identify import IDENTIFY_OPTIONS
+def test_every_option_of_identify_is_an_option_of_fit():
+    """One path: each keyword of the Python identify() is an option of phs-torch fit (a hyperparameter of the one
+    recipe's modules or of the data module, under its own name or the one below), or a function only Python passes."""
+    import inspect
 
-    text = " ".join(_help(["identify", "--help"], capsys).split())
-    for name in ("--structure", "--data.path", "--data.source", "--options", "--out", "--summary"):
-        assert name in text, name
-    for name in IDENTIFY_OPTIONS:
-        assert name in text, name
+    from phs_torch.lightning import ExactPHSLightningModule, PHSDataModule, VariationalPHSLightningModule
+    from phs_torch.training import identify
+
+    renamed = {"noise_scale": "error_model_scale", "model": "class_path", "dx": "derivatives", "dx_var": "derivatives"}
+    python_only = {"hamiltonian_mean", "progress"}  # a torch function of the states; a callback
+    options = {**{f"model.{k}": k for cls in (ExactPHSLightningModule, VariationalPHSLightningModule)
+                  for k in inspect.signature(cls).parameters}, "model.class_path": "class_path",
+               **{f"data.{k}": k for k in inspect.signature(PHSDataModule).parameters}}
+    names = set(options.values())
+    keywords = [p.name for p in inspect.signature(identify).parameters.values() if p.kind is p.KEYWORD_ONLY]
+    assert len(keywords) > 20
+    for name in keywords:
+        assert name in python_only or renamed.get(name, name) in names, name
 
 
 def test_fit_help_is_short_and_names_real_options(capsys):

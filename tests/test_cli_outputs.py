@@ -16,7 +16,6 @@ from phs_torch.errors import ConfigError
 
 from cli_helpers import run_cli
 
-SPEC = "{n: 2, J: [[0, 1], [-1, 0]], R: {diagonal: [0, 0.5], learnable: [false, true]}, G: [[0], [1]]}"
 
 
 def test_an_existing_output_is_refused_naming_the_option(tmp_path):
@@ -79,14 +78,11 @@ def test_rollout_and_simulate_refuse_an_existing_output(tmp_path, capsys, comman
     assert "missing.ckpt" in err and "exists" not in err and out.read_bytes() == b"previous"
 
 
-def test_identify_refuses_an_existing_or_locked_output(tmp_path, capsys):
-    out = tmp_path / "same.ckpt"
-    args = ["identify", "--structure", SPEC, "--data.path", str(tmp_path / "nothing.npz"), "--out", str(out)]
-    (tmp_path / "same.json").write_text("{}")
-    with pytest.raises(SystemExit):
-        run_cli(args)
-    assert f"summary: {tmp_path / 'same.json'} exists; pass --overwrite" in capsys.readouterr().err
-    with claimed_outputs({"out": out}, overwrite=False):  # another identify writing the same file
+def test_a_command_refuses_an_output_another_process_is_writing(tmp_path, capsys):
+    out = tmp_path / "same.npz"
+    args = ["rollout", "--ckpt_path", str(tmp_path / "missing.ckpt"), "--x0", "[1, 0]", "--out", str(out),
+            "--plot", "false", "--overwrite", "true"]
+    with claimed_outputs({"out": out}, overwrite=False):  # another rollout writing the same file
         with pytest.raises(SystemExit):
-            run_cli([*args, "--overwrite", "true"])
+            run_cli(args)
     assert "out: " + str(out) + " is being written by process" in capsys.readouterr().err

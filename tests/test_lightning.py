@@ -116,7 +116,7 @@ def test_the_one_recipe_in_lightning_is_identify(trained, datamodule):
 
 
 @pytest.mark.parametrize("levers", [{"basis_degree": 4, "learn_basis_variance": True},
-                                    {"noise_scale": "learned", "iterate": False}], ids=["basis", "noise_scale"])
+                                    {"error_model_scale": "learned", "iterate": False}], ids=["basis", "error_model_scale"])
 def test_the_levers_of_identify_in_lightning_are_identify(levers, datamodule, tmp_path):
     """identify()'s levers as module hyperparameters: the same parameters and predictions (1e-8 relative), and a
     checkpoint that predicts bit for bit (a basis fit's model conditioned on its weights' posterior)."""
@@ -126,8 +126,9 @@ def test_the_levers_of_identify_in_lightning_are_identify(levers, datamodule, tm
         warnings.simplefilter("ignore")
         t.fit(module, datamodule=datamodule)
         tr = datamodule.trajectories
+        options = {("noise_scale" if k == "error_model_scale" else k): v for k, v in levers.items()}  # (identify's name)
         ident = identify(torch.as_tensor(tr.t[0]), torch.as_tensor(tr.x[0]), build_structure(MAGNET),
-                         torch.as_tensor(tr.u[0]), **levers)
+                         torch.as_tensor(tr.u[0]), **options)
     ours, theirs = dict(module.model.named_parameters()), dict(ident.model.named_parameters())
     assert ours.keys() == theirs.keys()
     for name, p in theirs.items():
@@ -145,8 +146,8 @@ def test_the_levers_of_identify_in_lightning_are_identify(levers, datamodule, tm
 def test_the_levers_of_identify_are_checked_by_name():
     with pytest.raises(ConfigError, match="model.basis_degree: must be null or an int >= 1; got 0"):
         ExactPHSLightningModule(MAGNET, basis_degree=0)
-    with pytest.raises(ConfigError, match="model.noise_scale: must be 'fixed' or 'learned'; got 'auto'"):
-        ExactPHSLightningModule(MAGNET, noise_scale="auto")
+    with pytest.raises(ConfigError, match="model.error_model_scale: must be 'fixed' or 'learned'; got 'auto'"):
+        ExactPHSLightningModule(MAGNET, error_model_scale="auto")
     with pytest.raises(ConfigError, match="model.basis_variance: must be a positive number"):
         ExactPHSLightningModule(MAGNET, basis_degree=2, basis_variance=-1.0)
     with pytest.raises(ConfigError, match="model.basis_degree: a lever of the one recipe; it needs model.recipe: robust"):

@@ -9,7 +9,7 @@ docs/composition.md)::
 
     parts:
       - {name: motor, known: phs_torch.systems.motor_load:motor, ports: [voltage, shaft]}
-      - {name: load, checkpoint: load.ckpt, ports: [drive]}         # from phs-torch identify or fit
+      - {name: load, checkpoint: load.ckpt, ports: [drive]}         # from phs-torch fit or save_identification
     connections:
       - {feedback: [motor.shaft, load.drive]}                       # gain: 1.0 (a gyrator's ratio)
       - {junction: [a.voltage, b.voltage], name: v}                 # or driver: part.port; signs: [1, -1]
@@ -21,7 +21,7 @@ docs/composition.md)::
     seed: 0
 
 ``known`` names a function ``module:function`` returning a :class:`~phs_torch.systems.KnownPHS`; ``checkpoint``
-a checkpoint of ``phs-torch fit`` or ``phs-torch identify`` (one format, :func:`~phs_torch.lightning.load_phs_checkpoint`). The output ``.npz`` holds ``t (T,)``, ``mean``, ``lower``, ``upper`` (the 95 % band) ``(T, n)``,
+a checkpoint of ``phs-torch fit`` or :func:`~phs_torch.save_identification` (one format, :func:`~phs_torch.lightning.load_phs_checkpoint`). The output ``.npz`` holds ``t (T,)``, ``mean``, ``lower``, ``upper`` (the 95 % band) ``(T, n)``,
 ``samples (T, S, n)``, ``state_names``, ``ports`` and ``energy_residual`` (the largest energy-balance residual of
 the samples, :func:`~phs_torch.composition.energy_balance`).
 """

@@ -18,8 +18,7 @@ COMMANDS: dict[str, str] = {
     "validate": "derivative RMSE of a checkpoint on the config's validation trajectories",
     "test": "the same on the test split (the validation trajectories)",
     "predict": "posterior dx/dt and H (with variances) at the data's states -> predictions.npz",
-    "identify": "the one recipe from Python's identify() options, from a config -> checkpoint .ckpt + summary",
-    "rollout": "trajectories of a checkpoint (fit or identify) from initial states (constant input), with bands -> .npz + .png",
+    "rollout": "trajectories of a checkpoint from initial states (constant input), with bands -> .npz + .png",
     "simulate": "a checkpoint driven by a recorded input signal (t, u from an .npz), with bands -> .npz + .png",
     "compose": "a composite of learned and known PHS parts from a YAML config, driven, with bands -> .npz",
 }
@@ -120,7 +119,6 @@ def main_help(prog: str = "phs-torch") -> str:
         "examples:",
         f"  {prog} fit --config magnet_exact",
         f"  {prog} fit --config magnet_exact --data.path my_data.npz",
-        f"  {prog} identify --config magnet_identify",
         f"  {prog} rollout --ckpt_path CKPT --x0 \"[-3, 0]\" --t_end 20 --num_samples 64 --out rollout.npz",
         f"  {prog} simulate --ckpt_path CKPT --input signal.npz --out response.npz",
         "",

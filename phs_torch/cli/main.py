@@ -3,14 +3,12 @@
 Subcommands (``phs-torch --help`` lists them): ``fit``, ``validate``, ``test``, ``predict`` are
 LightningCLI subcommands driven by YAML configs (:mod:`phs_torch.cli.fit`); ``rollout`` and
 ``simulate`` load a checkpoint and integrate it (:mod:`phs_torch.cli.rollout`,
-:mod:`phs_torch.cli.simulate`); ``identify`` runs the robust identification from a config
-(:mod:`phs_torch.cli.identify`), whose file ``rollout`` integrates too::
+:mod:`phs_torch.cli.simulate`); ``compose`` joins learned and known parts (:mod:`phs_torch.cli.compose`)::
 
     phs-torch fit --config magnet_exact
     phs-torch fit --config magnet_exact --data.path data/magnet.npz
     phs-torch fit --config magnet_exact --ckpt_path last --trainer.max_epochs 2
     phs-torch rollout --ckpt_path CKPT --x0 "[-3, 0]" --t_end 100 --dt 0.01 --out rollout.npz
-    phs-torch identify --config magnet_identify
     phs-torch simulate --ckpt_path CKPT --input signal.npz --out response.npz
 
 ``--config`` takes a file or the name of a config shipped with the package
@@ -45,8 +43,7 @@ _LIGHTNING = ("fit", "validate", "test", "predict")
 
 #: the subcommands phs-torch runs itself (not through LightningCLI): name -> the module of this package
 #: whose ``main(argv)`` runs it
-COMMAND_MODULES: dict[str, str] = {"identify": "identify", "rollout": "rollout", "simulate": "simulate",
-                                   "compose": "compose"}
+COMMAND_MODULES: dict[str, str] = {"rollout": "rollout", "simulate": "simulate", "compose": "compose"}
 
 #: Lightning warnings that say nothing to a phs-torch user: the empty validation loader of a run without
 #: validation trajectories, and a deprecation inside Lightning itself

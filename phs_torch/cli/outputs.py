@@ -1,6 +1,6 @@
 """Output files that no command replaces unawares, and that two commands never write at once.
 
-``identify``, ``rollout`` and ``simulate`` write to paths the user names (``--out``, ``--png``,
+``rollout``, ``simulate`` and ``compose`` write to paths the user names (``--out``, ``--png``,
 ``--summary``). :func:`claimed_outputs` takes those paths for one command before it does any work:
 
 * a path that exists is refused, naming the option, unless the command runs with ``--overwrite``;

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
-from .identify import read_trajectories
+from ..lightning import read_trajectory_source
 from .integration import CheckpointInfo
 
 __all__ = ["read_overlay"]
@@ -28,11 +28,11 @@ def read_overlay(overlay: str | None, trajectory: int, info: CheckpointInfo) -> 
         if not data or (data.get("path") is None and data.get("source") is None):
             raise ConfigError(f"overlay: 'training' needs a checkpoint of phs-torch fit that names its data; {info.path} "
                               "does not: give the measured trajectory's file (--overlay PATH)")
-        trajs, _ = read_trajectories(data.get("path"), data.get("source"), dict(data.get("source_options") or {}))
+        trajs = read_trajectory_source(data.get("path"), data.get("source"), dict(data.get("source_options") or {}))
     else:
         if not Path(overlay).is_file():
             raise ConfigError(f"overlay: file not found: {overlay} (a trajectory file with t, x, or 'training')")
-        trajs, _ = read_trajectories(overlay, None, {})
+        trajs = read_trajectory_source(overlay, None, {})
     if not 0 <= trajectory < len(trajs.t):
         raise ConfigError(f"overlay_trajectory: {trajs.source} has {len(trajs.t)} trajectories (0..{len(trajs.t) - 1}); "
                           f"got {trajectory}")

@@ -47,7 +47,7 @@ __all__ = ["main", "rollout_checkpoint"]
 RolloutResult = dict[str, np.ndarray]
 
 _OWN: list[tuple[str, Any, Any, str]] = [
-    ("ckpt_path", str, ..., "a checkpoint written by phs-torch fit or phs-torch identify"),
+    ("ckpt_path", str, ..., "a checkpoint written by phs-torch fit (or phs_torch.save_identification)"),
     ("x0", list[float] | list[list[float]], ..., 'the initial state, n numbers ("[-3, 0]"), or several ("[[-3, 0], [2, 1]]")'),
     ("t_end", float, 100.0, "the last output time"),
     ("dt", float, 0.01, "the step of the output times t_start, t_start + dt, ..., t_end (the solver's steps are adaptive)"),

@@ -61,7 +61,7 @@ from .overlay import read_overlay
 __all__ = ["InputFile", "main", "read_input_file", "simulate_checkpoint"]
 
 _OWN: list[tuple[str, Any, Any, str]] = [
-    ("ckpt_path", str, ..., "a checkpoint written by phs-torch fit or phs-torch identify"),
+    ("ckpt_path", str, ..., "a checkpoint written by phs-torch fit (or phs_torch.save_identification)"),
     ("input", str, ..., "an .npz with t (T,), u (T, m) (or (T,) for m = 1) and optionally x0 (n,)"),
     ("x0", list[float] | None, None, "the initial state, n numbers (default: the file's x0, else x = 0)"),
     ("interpolation", Literal["zoh", "linear", "cubic"] | None, None,

@@ -30,7 +30,7 @@ from .checkpoint import (
     read_checkpoint,
     register_checkpoint_class,
 )
-from .datamodule import EpochSeededSampler, PHSDataModule, PHSPointDataset
+from .datamodule import EpochSeededSampler, PHSDataModule, PHSPointDataset, read_trajectory_source
 from .exact import ExactPHSLightningModule
 from .identification import load_identification, save_identification
 from .progress import EvaluationBar, TimeBar
@@ -67,6 +67,7 @@ __all__ = [
     "load_identification",
     "load_phs_checkpoint",
     "read_checkpoint",
+    "read_trajectory_source",
     "register_checkpoint_class",
     "run_directory",
     "save_identification",

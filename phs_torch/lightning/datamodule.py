@@ -35,7 +35,29 @@ from ..errors import ConfigError
 from ..systems import MEASURED, KnownCase, get_case
 from ..trajectories import TrajectorySet, read_trajectory_file, trajectory_set
 
-__all__ = ["EpochSeededSampler", "PHSDataModule", "PHSPointDataset"]
+__all__ = ["EpochSeededSampler", "PHSDataModule", "PHSPointDataset", "read_trajectory_source"]
+
+
+def read_trajectory_source(path: str | None, source: str | None, options: dict[str, Any]) -> TrajectorySet:
+    """The trajectories of a data section: the file ``path`` (``.npz``/``.csv``, :mod:`phs_torch.trajectories`), else
+    the known system ``source`` simulated with ``options`` (:mod:`phs_torch.systems.cases`) or the measured data set
+    ``source`` (:mod:`phs_torch.systems.measured`); a :class:`~phs_torch.errors.ConfigError` names the field."""
+    if path is not None:
+        return trajectory_set(read_trajectory_file(path), str(path))
+    if source is None:
+        raise ConfigError("data.path: give a trajectory file (data.path) or a known system to simulate (data.source)")
+    if source in MEASURED:
+        make = MEASURED[source]
+    else:
+        try:
+            make = get_case(source, "data.source").make_data
+        except ConfigError as err:
+            raise ConfigError(f"{err}, or a measured data set: {sorted(MEASURED)}") from None
+    try:
+        arrays = make(**options)
+    except TypeError as err:
+        raise ConfigError(f"data.source_options: {err}") from err
+    return trajectory_set(arrays, f"data.source={source}")
 
 ESTIMATORS = {"exact": estimate_derivatives, "windowed": estimate_derivatives_windowed}
 
@@ -141,7 +163,7 @@ class PHSDataModule(pl.LightningDataModule):
             raise ConfigError(f"data.first_points: needs at least 3 points per trajectory; got {first_points}")
         if not 0.0 <= val_fraction < 1.0:
             raise ConfigError(f"data.val_fraction: must be in [0, 1); got {val_fraction}")
-        self.trajectories = self._load(path, source, source_options or {})
+        self.trajectories = read_trajectory_source(path, source, source_options or {})
         if first_points is not None:
             self.trajectories = self.trajectories.head(first_points)
         if derivatives == "measured" and self.trajectories.dx is None:
@@ -153,24 +175,6 @@ class PHSDataModule(pl.LightningDataModule):
         self.setup_seconds: float | None = None  # time of the derivative estimation
 
     # ------------------------------------------------------------------ reading and splitting
-    @staticmethod
-    def _load(path: str | None, source: str | None, options: dict[str, Any]) -> TrajectorySet:
-        if path is not None:
-            return trajectory_set(read_trajectory_file(path), str(path))
-        if source is None:
-            raise ConfigError("data.path: give a trajectory file (data.path) or a known system to simulate (data.source)")
-        if source in MEASURED:
-            make = MEASURED[source]
-        else:
-            try:
-                make = get_case(source, "data.source").make_data
-            except ConfigError as err:
-                raise ConfigError(f"{err}, or a measured data set: {sorted(MEASURED)}") from None
-        try:
-            arrays = make(**options)
-        except TypeError as err:
-            raise ConfigError(f"data.source_options: {err}") from err
-        return trajectory_set(arrays, f"data.source={source}")
 
     def _split(self, fraction: float, ids: list[int] | None, seed: int) -> tuple[list[int], list[int]]:
         all_ids = self.trajectories.ids

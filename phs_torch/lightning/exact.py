@@ -83,8 +83,9 @@ class ExactPHSLightningModule(PHSLightningModule):
             paper recipe), e.g. ``{window_length: 32, steps: 60}``; None: none.
         hamiltonian_kernel: the GP prior's kernel of H in the robust recipe, ``"se"`` (default) or ``"matern52"``
             (:func:`~phs_torch.training.identify`).
-        noise_scale, iterate, basis_degree, basis_variance, learn_basis_variance: the robust recipe's levers of
-            :func:`~phs_torch.training.identify` (the error model's covariance fixed or times a learned scale; the
+        error_model_scale, iterate, basis_degree, basis_variance, learn_basis_variance: the robust recipe's levers
+            of :func:`~phs_torch.training.identify` (its ``noise_scale``: the error model's covariance fixed or times a
+            learned scale; the
             noise's Jacobian from the first fit or the pre-fit; a polynomial basis of that degree in H with its
             weights marginalised, :mod:`~phs_torch.training.basis`, conditioned on after the last epoch, so a fit
             with it must end by ``trainer.max_epochs``).
@@ -110,7 +111,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         disagreement: float = 3.0,
         refine: dict[str, Any] | None = None,
         hamiltonian_kernel: Literal["se", "matern52"] = "se",
-        noise_scale: Literal["fixed", "learned"] = "fixed",
+        error_model_scale: Literal["fixed", "learned"] = "fixed",
         iterate: bool = True,
         basis_degree: int | None = None,
         basis_variance: float = 1e4,
@@ -118,7 +119,7 @@ class ExactPHSLightningModule(PHSLightningModule):
     ) -> None:
         super().__init__(structure)
         check_recipe_settings(recipe, start, noise, coarse_points, hamiltonian_kernel)
-        check_exact_levers(recipe, noise_scale, iterate, basis_degree, basis_variance, learn_basis_variance)
+        check_exact_levers(recipe, error_model_scale, iterate, basis_degree, basis_variance, learn_basis_variance)
         if max_iter < 1:
             raise ConfigError(f"model.max_iter: must be a positive int; got {max_iter}")
         if lr <= 0:
@@ -149,7 +150,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         self._recipe_state = {"problem": problem, "jacobian": prefit.jacobian, "prefit": entry_values(structure)}
         self.fit_warnings = list(prefit.warnings)
         model = recipe_model(problem, structure, prefit.jacobian, hamiltonian_kernel=hp.hamiltonian_kernel,
-                             noise_scale=hp.noise_scale)
+                             noise_scale=hp.error_model_scale)
         self.basis_prior = basis_prior(problem, hp.basis_degree, hp.basis_variance, hp.learn_basis_variance)
         attach_basis_prior(model, self.basis_prior)
         return model
@@ -164,7 +165,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         state, jacobian, evaluations = coarse_fit(problem, model.data_structure, recipe["jacobian"],
                                                   coarse_points=hp.coarse_points, max_iter=hp.max_iter,
                                                   tolerance=hp.tolerance, hamiltonian_kernel=hp.hamiltonian_kernel,
-                                                  noise_scale=hp.noise_scale, prior=self.basis_prior,
+                                                  noise_scale=hp.error_model_scale, prior=self.basis_prior,
                                                   iterate=hp.iterate)
         model.likelihood.set_covariance(problem.noise_covariance(jacobian))
         model.load_state_dict(state, strict=False)

@@ -43,20 +43,20 @@ def check_recipe_settings(recipe: str, start: str, noise: str, coarse_points: in
                           "'matern52' needs model.recipe: robust")
 
 
-def check_exact_levers(recipe: str, noise_scale: str, iterate: bool, basis_degree: int | None, basis_variance: float,
+def check_exact_levers(recipe: str, error_model_scale: str, iterate: bool, basis_degree: int | None, basis_variance: float,
                        learn_basis_variance: bool) -> None:
-    """The exact module's levers of the one recipe (:func:`~phs_torch.training.identify`'s ``noise_scale``,
-    ``iterate`` and basis prior), refused with a :class:`~phs_torch.errors.ConfigError` naming the setting; each
+    """The exact module's levers of the one recipe (:func:`~phs_torch.training.identify`'s ``noise_scale`` as
+    ``error_model_scale``, ``iterate`` and basis prior), refused with a :class:`~phs_torch.errors.ConfigError` naming the setting; each
     needs ``recipe: robust`` when it is not its default."""
-    if noise_scale not in ("fixed", "learned"):
-        raise ConfigError(f"model.noise_scale: must be 'fixed' or 'learned'; got {noise_scale!r}")
+    if error_model_scale not in ("fixed", "learned"):
+        raise ConfigError(f"model.error_model_scale: must be 'fixed' or 'learned'; got {error_model_scale!r}")
     if not isinstance(iterate, bool):
         raise ConfigError(f"model.iterate: must be true or false; got {iterate!r}")
     if basis_degree is not None and (isinstance(basis_degree, bool) or not isinstance(basis_degree, int) or basis_degree < 1):
         raise ConfigError(f"model.basis_degree: must be null or an int >= 1; got {basis_degree!r}")
     if isinstance(basis_variance, bool) or not isinstance(basis_variance, (int, float)) or not 0 < basis_variance < float("inf"):
         raise ConfigError(f"model.basis_variance: must be a positive number; got {basis_variance!r}")
-    changed = [name for name, value, default in (("noise_scale", noise_scale, "fixed"), ("iterate", iterate, True),
+    changed = [name for name, value, default in (("error_model_scale", error_model_scale, "fixed"), ("iterate", iterate, True),
                                                  ("basis_degree", basis_degree, None),
                                                  ("learn_basis_variance", learn_basis_variance, False)) if value != default]
     if changed and recipe != "robust":
