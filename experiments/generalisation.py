@@ -25,6 +25,9 @@ Recipes:
 * ``previous-prefit``: the same with ``fit_exact``'s default now, the polynomial pre-fit start;
 * ``plain``: the plain reference (also added by ``--plain``; no bands);
 * ``identify``: ``phs_torch.training.identify`` with bands from ``phs_torch.bands.sample_identified``;
+* ``fit``: ``phs-torch fit`` (the Lightning module of the one recipe, in this process) on the trajectories as an
+  ``.npz``, its checkpoint read by ``phs_torch.load_identification`` and scored as ``identify``'s (the systems
+  whose structure a spec describes: constant J, R, G);
 * the lever study, ``identify`` with one lever switched: ``identify-se`` (SE time-GP instead of
   Matern-5/2), ``identify-m72`` (the smoother Matern-7/2 time-GP), ``identify-scale`` (the
   error model's covariance times a scale learned by the marginal likelihood), ``identify-cdd`` (derivative covariance without the errors-in-variables terms),
@@ -48,6 +51,7 @@ rises above the training data's energies, and apply the coverage criterion to th
 
     python experiments/generalisation.py --recipes previous --seeds 0 1 2 3 4 --plain --json out.json
     python experiments/generalisation.py --systems pendulum rlc --seeds 0 --samples 32
+    python experiments/generalisation.py --recipes identify fit --seeds 0 1 2 3 4 --json fit.json   # Python vs CLI
     python experiments/generalisation.py --heldout --recipes identify previous-prefit --plain --json h.json
     python experiments/generalisation.py --merge a.json b.json      # tables from saved runs
     python experiments/generalisation.py --merge a.json b.json --markdown --recipes identify   # docs/generalisation.md
@@ -175,8 +179,47 @@ def recipe_identify(case: Case, trajs, seed: int, options: dict | None = None, p
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         ident = identify([tr.t for tr in trajs], [tr.x for tr in trajs], structure, u=_inputs(trajs), **(options or {}))
+    return identified_fitted(case, ident, structure, _python_warnings(caught), posterior, sample_identified, skipped)
+
+
+def recipe_fit(case: Case, trajs, seed: int) -> Fitted:
+    """``phs-torch fit`` (in this process): the exact model by the one recipe (``ExactPHSLightningModule``, the
+    command's defaults) on the trajectories written to an ``.npz``, with the case's structure as a spec; its
+    checkpoint read back by ``phs_torch.load_identification`` and scored as ``identify``'s (a structure that no
+    spec describes, a state-dependent J or R, is Python's only: the case fails with that reason)."""
+    import tempfile
+
+    import numpy as np
+
+    from phs_torch.bands import sample_identified
+    from phs_torch.cli import run
+    from phs_torch.lightning import load_identification
+    from phs_torch.structure import structure_spec
+    from phs_torch.trajectories import write_trajectory_file
+
+    spec = structure_spec(case.make_structure())  # (ValueError for a state-dependent structure)
+    arrays = {"t": np.concatenate([tr.t.numpy() for tr in trajs]), "x": np.concatenate([tr.x.numpy() for tr in trajs]),
+              "trajectory": np.concatenate([np.full(len(tr.t), k) for k, tr in enumerate(trajs)])}
+    if trajs[0].u is not None:
+        arrays["u"] = np.concatenate([tr.u.numpy() for tr in trajs])
+    began = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        path = write_trajectory_file(Path(tmp) / f"{case.name}.npz", arrays)
+        run(["fit", "--model", "phs_torch.lightning.ExactPHSLightningModule", "--model.init_args.structure",
+             json.dumps(spec), "--data.path", str(path), "--trainer.max_epochs", "1", "--trainer.enable_progress_bar",
+             "false", "--trainer.logger.init_args.save_dir", tmp, "--run_name", "suite", "--num_threads",
+             str(torch.get_num_threads())])
+        ident = load_identification(Path(tmp) / "suite" / "version_0" / "checkpoints" / "suite.ckpt")
+    fitted = identified_fitted(case, ident, ident.structure, _python_warnings(caught), "auto", sample_identified, "")
+    fitted.seconds = time.perf_counter() - began  # (the command's whole run: data, derivatives, fit, checkpoint)
+    return fitted
+
+
+def identified_fitted(case: Case, ident, structure, python: list[str], posterior: str | None, sample_identified,
+                      skipped: str) -> Fitted:
+    """An :class:`~phs_torch.training.Identification` (its learned ``structure``) as a :class:`Fitted`."""
     info: dict = {}
-    python = _python_warnings(caught)
     if python:
         info["python_warnings"] = python
     if sample_identified is None:
@@ -236,6 +279,7 @@ RECIPES: dict[str, Callable[[Case, list, int], Fitted]] = {
     "plain": recipe_plain,
     "previous-prefit": lambda c, tr, s: recipe_previous(c, tr, s, start="prefit"),
     "identify": recipe_identify,
+    "fit": recipe_fit,  # phs-torch fit (Lightning), the one recipe's command
     # the levers of identify, one switched off at a time (the lever study of docs/generalisation.md)
     "identify-se": lambda c, tr, s: recipe_identify(c, tr, s, {"time_kernel": "se"}),
     "identify-variational": lambda c, tr, s: recipe_identify(c, tr, s, {"model": "variational"}),
