@@ -6,17 +6,28 @@ centred H RMSE on the grid [-4, 4]^2 (step 0.1); the trajectory MSE from x0 = [-
 0..100 s every 0.01 s; the coverage of the true trajectory by the central bands of S sampled
 Hamiltonians at 50/80/90/95 % over 0..20 s and 0..100 s. "paper path" is ``prepare_data`` +
 ``ExactPHSModel.from_data`` + ``fit_exact`` + ``sample_hamiltonians`` (docs/magnet_oscillator.md's figures);
-"identify" is :func:`phs_torch.training.identify` + :func:`phs_torch.bands.sample_identified`.
+"identify" is :func:`phs_torch.training.identify` + :func:`phs_torch.bands.sample_identified`; "fit" is the main
+command, ``phs-torch fit --config magnet_exact`` (in this process), its checkpoint read by
+:func:`phs_torch.load_identification`, bands as identify's.
+
+``--inside`` scores the bands on a test set inside the training region instead of the one case-study trajectory:
+from each true state of the training trajectory at 4, 8, ..., 44 s and from [-3, 0], u = 0, 0..20 s every 0.02 s,
+the coverage of each test's true trajectory at 50/80/90/95 %, then the mean over the tests (one trajectory's
+coverage is one correlated draw: its time points share the model's error, so calibration is judged over many).
 
     python experiments/magnet_identify.py               # 5 seeds, S = 128 (~4 min on 2 cores)
     python experiments/magnet_identify.py --seeds 0 --samples 32
+    python experiments/magnet_identify.py --paths fit --inside           # the main command on 12 inside tests
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import tempfile
 import time
 import warnings
+from pathlib import Path
 
 import torch
 from magnet_oscillator import magnet_structure
@@ -29,9 +40,66 @@ from phs_torch.systems import (
     magnet_oscillator,
     magnet_training_data,
 )
+from phs_torch.cli import run as run_command
+from phs_torch.lightning import load_identification
 from phs_torch.training import identify
 
 LEVELS = (0.5, 0.8, 0.9, 0.95)
+#: the inside test set's starts: the true training states at these times (s), and the case study's [-3, 0]
+INSIDE_STARTS = tuple(range(4, 45, 4))
+
+
+def fit_command(seed: int):
+    """``phs-torch fit --config magnet_exact`` on the training set of noise seed ``seed``: its identification."""
+    with tempfile.TemporaryDirectory() as tmp:
+        run_command(["fit", "--config", "magnet_exact", "--data.source_options",
+                     json.dumps({"num_points": 501, "noise_std": 0.15, "seed": seed}), "--trainer.enable_progress_bar",
+                     "false", "--trainer.logger.init_args.save_dir", tmp, "--run_name", "magnet", "--num_threads", "1"])
+        return load_identification(Path(tmp) / "magnet" / "version_0" / "checkpoints" / "magnet.ckpt")
+
+
+def inside_tests(seed: int, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The inside test set (see the module doc): starts ``(B, 2)`` and true trajectories ``(T, B, 2)``."""
+    clean = magnet_training_data(seed=seed, noise_std=0.0)
+    index = torch.tensor([round(10 * s) for s in INSIDE_STARTS])
+    x0s = torch.cat([clean.x[index], torch.tensor([[-3.0, 0.0]], dtype=torch.float64)])
+    return x0s, torch.stack([magnet_oscillator().simulate(x0, t, None) for x0 in x0s], 1)
+
+
+def run_inside(path: str, seed: int, samples: int, t: torch.Tensor) -> dict:
+    """Identify (``path``: identify or fit) and score the bands on the inside test set: each test's coverage."""
+    data = magnet_training_data(seed=seed)
+    start = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ident = fit_command(seed) if path == "fit" else identify(data.t, data.x, magnet_structure(), u=data.u)
+        seconds = time.perf_counter() - start
+        x0s, truth = inside_tests(seed, t)
+        with torch.no_grad():
+            paths = sample_identified(ident, x0s, t, num_samples=samples, seed=seed)  # (T, S, B, 2)
+    tests = []
+    for b in range(x0s.shape[0]):
+        bands = TrajectoryBands.from_trajectories(t, paths[:, :, b:b + 1], None, LEVELS)
+        tests.append({"coverage": bands.coverage(truth[:, b]), "w95": bands.width(0.95)})
+    return {"r": float(ident.structure.dissipation()[1, 1].detach()), "tests": tests, "seconds": seconds}
+
+
+def main_inside(paths: list[str], seeds: list[int], samples: int) -> None:
+    t = torch.arange(0, 1001, dtype=torch.float64) * 0.02
+    cov = lambda c: "/".join(f"{100 * c[lv]:.0f}" for lv in LEVELS)
+    for path in paths:
+        means = []
+        for seed in seeds:
+            r = run_inside(path, seed, samples, t)
+            mean = {lv: sum(test["coverage"][lv] for test in r["tests"]) / len(r["tests"]) for lv in LEVELS}
+            means.append(mean)
+            per = " ".join(cov(test["coverage"]) for test in r["tests"])
+            print(f"{path:9s} seed {seed}  r {r['r']:.4f}  mean cov {cov(mean)}  per test (starts at "
+                  f"{', '.join(map(str, INSIDE_STARTS))} s, [-3, 0]): {per}  fit {r['seconds']:.1f} s", flush=True)
+        overall = {lv: sum(m[lv] for m in means) / len(means) for lv in LEVELS}
+        low = min(m[0.95] for m in means)
+        print(f"{path:9s} MEAN over {len(seeds)} seeds x {len(INSIDE_STARTS) + 1} tests: cov {cov(overall)} "
+              f"(lowest seed at 95 %: {100 * low:.0f})", flush=True)
 
 
 def run(path: str, seed: int, samples: int, t: torch.Tensor, truth: torch.Tensor, grid: torch.Tensor) -> dict:
@@ -41,8 +109,9 @@ def run(path: str, seed: int, samples: int, t: torch.Tensor, truth: torch.Tensor
     start = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        if path == "identify":
-            ident = identify(data.t, data.x, structure, u=data.u)
+        if path in ("identify", "fit"):
+            ident = identify(data.t, data.x, structure, u=data.u) if path == "identify" else fit_command(seed)
+            structure = ident.structure
             seconds = time.perf_counter() - start
             H = ident.hamiltonian(grid)
             with torch.no_grad():
@@ -72,14 +141,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--samples", type=int, default=128)
+    parser.add_argument("--paths", nargs="+", default=["paper path", "identify"], choices=["paper path", "identify", "fit"])
+    parser.add_argument("--inside", action="store_true", help="score the bands on the inside test set (module doc)")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.inside:
+        main_inside(args.paths, args.seeds, args.samples)
+        return
     t = torch.arange(0, 10001, dtype=torch.float64) * 0.01
     truth = magnet_oscillator().simulate(torch.tensor([-3.0, 0.0], dtype=torch.float64), t, None)
     g = torch.arange(-40, 41, dtype=torch.float64) / 10
     grid = torch.stack([a.reshape(-1) for a in torch.meshgrid(g, g, indexing="ij")], -1)
     cov = lambda c: "/".join(f"{100 * c[lv]:.0f}" for lv in LEVELS)
-    for path in ("paper path", "identify"):
+    for path in args.paths:
         rows = []
         for seed in args.seeds:
             r = run(path, seed, args.samples, t, truth, grid)
