@@ -143,6 +143,26 @@ def test_the_levers_of_identify_in_lightning_are_identify(levers, datamodule, tm
     assert torch.equal(load_phs_checkpoint(ckpt).predict_hamiltonian(x), module.predict_hamiltonian(x))
 
 
+def test_the_checkpoint_of_the_last_epoch_holds_the_bound_warnings(tmp_path):
+    """The step-5 checks run at the last epoch's end, before ModelCheckpoint writes: the damping of an undamped
+    pendulum ends at its bound 0, and the checkpoint's identification says so."""
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    from cli_helpers import pendulum_arrays
+    from phs_torch.trajectories import write_trajectory_file
+
+    path = write_trajectory_file(tmp_path / "undamped.npz", pendulum_arrays(num_points=61, t_end=6.0, damping=0.0))
+    dm = PHSDataModule(path=str(path))
+    module = ExactPHSLightningModule(MAGNET)
+    saver = ModelCheckpoint(dirpath=tmp_path, filename="last")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        trainer(tmp_path, enable_checkpointing=True, callbacks=[saver]).fit(module, datamodule=dm)
+    saved = load_identification(tmp_path / "last.ckpt")
+    assert any("R[2,2]" in w and "lower bound 0" in w for w in saved.warnings), saved.warnings
+    assert saved.warnings == module.fit_warnings
+
+
 def test_the_levers_of_identify_are_checked_by_name():
     with pytest.raises(ConfigError, match="model.basis_degree: must be null or an int >= 1; got 0"):
         ExactPHSLightningModule(MAGNET, basis_degree=0)

@@ -91,6 +91,7 @@ class PHSLightningModule(pl.LightningModule):
         self.fit_seconds: float | None = None
         self.fit_info: dict[str, Any] = {}
         self._fit_began: float | None = None
+        self._checked = False  # whether this fit's step-5 checks ran
 
     # ------------------------------------------------------------------ subclass API
     def build_model(self, data: PHSData) -> nn.Module:
@@ -132,9 +133,21 @@ class PHSLightningModule(pl.LightningModule):
         """``"robust"`` (the one recipe) or ``"paper"`` (a module without the option, or an older checkpoint)."""
         return self.hparams.get("recipe", "paper")
 
+    def check_after_last_epoch(self) -> None:
+        """The one recipe's checks (step 5) once the last epoch is done, before the checkpoint callback writes it (so
+        the checkpoint's warnings hold them): entries at a bound, entries the fit moved far from the pre-fit
+        (:func:`~phs_torch.lightning.one_recipe.recipe_checks`); nothing for the paper recipe. Subclasses call it in
+        ``on_train_epoch_end`` after their own last steps; a fit that ends otherwise (``max_steps``, a callback) is
+        checked in ``on_fit_end``."""
+        if self.last_epoch_done:
+            self._recipe_checks()
+
     def on_fit_end(self) -> None:
-        """The one recipe's checks (step 5): entries at a bound, entries the fit moved far from the pre-fit
-        (:func:`~phs_torch.lightning.one_recipe.recipe_checks`); nothing for the paper recipe."""
+        if not self._checked:
+            self._recipe_checks()
+
+    def _recipe_checks(self) -> None:
+        self._checked = True
         if self.recipe != "robust" or self.model is None:
             return
         prefit = None if self._recipe_state is None else self._recipe_state["prefit"]
@@ -207,6 +220,7 @@ class PHSLightningModule(pl.LightningModule):
         # Lightning keeps each submodule's train/eval mode as it finds it; a GP in eval mode would
         # train on its predictive distribution (exact) or on stale cached factors (variational).
         self._require_model().train()
+        self._checked = False
         if self.fit_seconds is not None:  # training goes on from a checkpoint: its seconds and counts are this run's
             self._fit_began, self.fit_seconds = time.perf_counter() - self.fit_seconds, None
             self.fit_info = {k: v for k, v in self.fit_info.items() if k not in ("evaluations", "loss")}

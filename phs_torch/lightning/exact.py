@@ -266,6 +266,7 @@ class ExactPHSLightningModule(PHSLightningModule):
             condition_on_basis(model, self.basis_prior)
             del model.basis_prior  # the fitted variances live on in the weights' posterior covariance
             self.basis_prior = None
+        self.check_after_last_epoch()
         values = {"train/loss": loss, "train/evaluations": float(self.evaluations), **self.learned_values()}
         self.log_dict({k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}, sync_dist=True)
         self.log("loss", torch.tensor(loss, dtype=torch.float64), prog_bar=True, logger=False, sync_dist=True)

@@ -394,6 +394,7 @@ class VariationalPHSLightningModule(PHSLightningModule):
     def on_train_epoch_end(self) -> None:
         self.refine_after_last_epoch()
         self.finish_after_last_epoch()
+        self.check_after_last_epoch()
         values = self.learned_values()
         self.log_dict({k: torch.tensor(v, dtype=torch.float64) for k, v in values.items()}, sync_dist=True)
 
