@@ -163,6 +163,27 @@ def test_the_checkpoint_of_the_last_epoch_holds_the_bound_warnings(tmp_path):
     assert saved.warnings == module.fit_warnings
 
 
+def test_a_warning_of_the_first_fit_is_kept_with_the_fit(datamodule, tmp_path, monkeypatch):
+    """As identify keeps the warnings its steps issue, the module keeps those of its first fit (e.g. fit_exact's
+    non-finite step), in its fit warnings and its checkpoint's identification, and issues them."""
+    import phs_torch.lightning.exact as exact_module
+
+    original = exact_module.coarse_fit
+
+    def warning_coarse_fit(*args, **kwargs):
+        warnings.warn("fit_exact: a step at evaluation 7 made the marginal likelihood non-finite", UserWarning)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(exact_module, "coarse_fit", warning_coarse_fit)
+    module = ExactPHSLightningModule(MAGNET, max_iter=5)
+    t = trainer(tmp_path)
+    with pytest.warns(UserWarning, match="evaluation 7 made the marginal likelihood non-finite"):
+        t.fit(module, datamodule=datamodule)
+    assert any("evaluation 7" in w for w in module.fit_warnings)
+    t.save_checkpoint(tmp_path / "warned.ckpt")
+    assert any("evaluation 7" in w for w in load_identification(tmp_path / "warned.ckpt").warnings)
+
+
 def test_the_levers_of_identify_are_checked_by_name():
     with pytest.raises(ConfigError, match="model.basis_degree: must be null or an int >= 1; got 0"):
         ExactPHSLightningModule(MAGNET, basis_degree=0)

@@ -13,10 +13,12 @@ of :class:`~phs_torch.models.PHSPredictive` (what the exact and the variational 
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import time
-from collections.abc import Callable, Mapping
+import warnings
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import fields
 from typing import Any
 
@@ -132,6 +134,19 @@ class PHSLightningModule(pl.LightningModule):
     def recipe(self) -> str:
         """``"robust"`` (the one recipe) or ``"paper"`` (a module without the option, or an older checkpoint)."""
         return self.hparams.get("recipe", "paper")
+
+    @contextlib.contextmanager
+    def recording_warnings(self) -> Iterator[None]:
+        """The user warnings a step of the fit issues inside this context join :attr:`fit_warnings` (so the fit summary
+        and the checkpoint's identification keep them, as :func:`~phs_torch.training.identify` keeps its own) and are
+        issued again as they were."""
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            yield
+        for w in caught:
+            if issubclass(w.category, UserWarning):
+                self.fit_warnings = list(dict.fromkeys([*self.fit_warnings, str(w.message)]))
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
 
     def check_after_last_epoch(self) -> None:
         """The one recipe's checks (step 5) once the last epoch is done, before the checkpoint callback writes it (so

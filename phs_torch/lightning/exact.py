@@ -162,11 +162,12 @@ class ExactPHSLightningModule(PHSLightningModule):
             return
         hp, model, recipe = self.hparams, self._require_model(), self._recipe_state
         problem = recipe["problem"]
-        state, jacobian, evaluations = coarse_fit(problem, model.data_structure, recipe["jacobian"],
-                                                  coarse_points=hp.coarse_points, max_iter=hp.max_iter,
-                                                  tolerance=hp.tolerance, hamiltonian_kernel=hp.hamiltonian_kernel,
-                                                  noise_scale=hp.error_model_scale, prior=self.basis_prior,
-                                                  iterate=hp.iterate)
+        with self.recording_warnings():
+            state, jacobian, evaluations = coarse_fit(problem, model.data_structure, recipe["jacobian"],
+                                                      coarse_points=hp.coarse_points, max_iter=hp.max_iter,
+                                                      tolerance=hp.tolerance, hamiltonian_kernel=hp.hamiltonian_kernel,
+                                                      noise_scale=hp.error_model_scale, prior=self.basis_prior,
+                                                      iterate=hp.iterate)
         model.likelihood.set_covariance(problem.noise_covariance(jacobian))
         model.load_state_dict(state, strict=False)
         self.evaluations += evaluations

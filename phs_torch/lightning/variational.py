@@ -255,9 +255,10 @@ class VariationalPHSLightningModule(PHSLightningModule):
                 return
             model, recipe = self._require_model(), self._recipe_state
             problem = recipe["problem"]
-            state, jacobian, _ = coarse_fit(problem, model.data_structure, recipe["jacobian"],
-                                            coarse_points=hp.coarse_points, max_iter=hp.max_iter,
-                                            hamiltonian_kernel=hp.hamiltonian_kernel)
+            with self.recording_warnings():
+                state, jacobian, _ = coarse_fit(problem, model.data_structure, recipe["jacobian"],
+                                                coarse_points=hp.coarse_points, max_iter=hp.max_iter,
+                                                hamiltonian_kernel=hp.hamiltonian_kernel)
             start_hyperparameters(model, state)
             self.banded_noise = problem.banded_noise(jacobian)
             return
