@@ -171,13 +171,13 @@ def test_a_warning_of_the_first_fit_is_kept_with_the_fit(datamodule, tmp_path, m
     original = exact_module.coarse_fit
 
     def warning_coarse_fit(*args, **kwargs):
-        warnings.warn("fit_exact: a step at evaluation 7 made the marginal likelihood non-finite", UserWarning)
+        warnings.warn("fit_exact: a step at evaluation 7 made the marginal likelihood non-finite", RuntimeWarning)
         return original(*args, **kwargs)
 
     monkeypatch.setattr(exact_module, "coarse_fit", warning_coarse_fit)
     module = ExactPHSLightningModule(MAGNET, max_iter=5)
     t = trainer(tmp_path)
-    with pytest.warns(UserWarning, match="evaluation 7 made the marginal likelihood non-finite"):
+    with pytest.warns(RuntimeWarning, match="evaluation 7 made the marginal likelihood non-finite"):
         t.fit(module, datamodule=datamodule)
     assert any("evaluation 7" in w for w in module.fit_warnings)
     t.save_checkpoint(tmp_path / "warned.ckpt")

@@ -137,14 +137,14 @@ class PHSLightningModule(pl.LightningModule):
 
     @contextlib.contextmanager
     def recording_warnings(self) -> Iterator[None]:
-        """The user warnings a step of the fit issues inside this context join :attr:`fit_warnings` (so the fit summary
-        and the checkpoint's identification keep them, as :func:`~phs_torch.training.identify` keeps its own) and are
-        issued again as they were."""
+        """The warnings (but deprecations) a step of the fit issues inside this context join :attr:`fit_warnings` (so
+        the fit summary and the checkpoint's identification keep them, as :func:`~phs_torch.training.identify` keeps its
+        own) and are issued again as they were."""
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             yield
         for w in caught:
-            if issubclass(w.category, UserWarning):
+            if not issubclass(w.category, (DeprecationWarning, PendingDeprecationWarning)):
                 self.fit_warnings = list(dict.fromkeys([*self.fit_warnings, str(w.message)]))
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
 
