@@ -90,7 +90,10 @@ def test_summary_files_and_contents(fitted, tmp_path, capsys):
     result = summary.summary
     assert result.model == "ExactPHSLightningModule" and result.points == 251 and (result.n, result.m) == (2, 1)
     assert result.fit["evaluations"] == module.evaluations and result.fit["loss"] == module.final_loss
-    assert result.fit["converged"] is True and result.warnings == []
+    # the one recipe's step-5 checks run before the summary is written: it holds their warnings (here the input gain,
+    # whose pre-fit on these 25 s is 5x the GP fit's) and no others
+    assert result.fit["converged"] is True and result.warnings == module.fit_warnings
+    assert len(result.warnings) == 1 and "G[2,1]: the GP fit" in result.warnings[0]
     text_path, json_path = result.write(tmp_path)
     data = json.loads(json_path.read_text())
     assert [e["name"] for e in data["entries"]] == ["R[2,2]", "G[2,1]"] and data["fit"]["optimizer"] == "L-BFGS"
