@@ -5,6 +5,7 @@ the one recipe's variational model (learned vs true entries, against the exact m
 
 from __future__ import annotations
 
+import importlib
 import math
 import warnings
 
@@ -29,7 +30,7 @@ from phs_torch.noise import (
 )
 from phs_torch.bands import sample_identified
 from phs_torch.structure import PHSStructure
-from phs_torch.training import collapsed_bound, identify
+from phs_torch.training import collapsed, collapsed_bound, identify
 
 D64 = torch.float64
 
@@ -287,11 +288,24 @@ def test_banded_elbo_at_the_optimal_q_is_the_collapsed_bound(two_trajectories):
     assert result.losses[-1] < result.losses[0] - 0.5
 
 
-def test_identify_variational_widens_its_drift_posterior_to_cover_the_smoothing_bias(suite_case):
+def test_identify_variational_widens_its_drift_posterior_to_cover_the_smoothing_bias(suite_case, monkeypatch):
     """The suite's Duffing oscillator (10 % noise, about 25 samples per period: the time-GP's smoothing bias is a
-    sizeable part of its derivative error): with q(v) widened by the plug-in bias the drift's posterior errors
-    against the true vector field are about its std (RMS z near 1, both components), and q(v) as fitted (its
-    covariance divided back by kappa) is narrower than its errors."""
+    sizeable part of its derivative error): q(v) widened by the plug-in bias keeps its mean and gains a rank-one
+    covariance term; at every state (the training states and states off them) the drift's posterior variance grows
+    by the square of the shift that the plug-in bias makes in its mean (recomputed here from its definition:
+    q(v)'s optimum for the targets less the bias); its errors against the true vector field are then about its std
+    (RMS z near 1, both components), while q(v) as fitted is narrower than its errors."""
+    identify_module = importlib.import_module("phs_torch.training.identify")  # (the package exports the function)
+    seen = {}
+    widen = identify_module.cover_smoothing_bias
+
+    def recording(model, problem, noise, time_kernel, window):
+        q = model.variational_strategy.variational_distribution
+        seen.update(mean=q.mean.detach().clone(), covariance=q.covariance_matrix.detach().clone(), problem=problem,
+                    noise=noise, time_kernel=time_kernel, window=window)
+        return widen(model, problem, noise, time_kernel, window)
+
+    monkeypatch.setattr(identify_module, "cover_smoothing_bias", recording)
     case = suite_case("duffing")
     data = case.training_data(0)
     t, x, u = [d.t for d in data], [d.x for d in data], [d.u for d in data]
@@ -299,20 +313,45 @@ def test_identify_variational_widens_its_drift_posterior_to_cover_the_smoothing_
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ident = identify(t, x, structure, u=u, model="variational", num_inducing=64, band=8)
-    kappa = ident.info["bias_inflation"]
-    assert kappa > 1.2
+    assert ident.info["bias_inflation"] > 1.2
     model, X = ident.model, torch.cat(x)
-    truth = case.system.derivative(X, None)
     q = model.variational_strategy.variational_distribution
     mean, covariance = q.mean.detach().clone(), q.covariance_matrix.detach().clone()
+    assert torch.allclose(mean, seen["mean"], rtol=1e-9, atol=1e-12)
+    added = torch.linalg.eigvalsh(covariance - seen["covariance"])
+    assert float(added[-1]) > 0 and float(added[:-1].abs().max()) < 1e-8 * float(added[-1])
+    # the shift of the drift's posterior mean that the plug-in bias makes, from its definition
+    problem, noise = seen["problem"], seen["noise"]
+    estimate = problem.estimate
+    again, _ = estimate_derivatives_matern(estimate.split(estimate.t), estimate.split(estimate.x_smooth),
+                                           kind=seen["time_kernel"], window=seen["window"],
+                                           band=noise.band.shape[1] - 1, hyperparameters=estimate.hyperparameters)
+    bias = problem.standardisation.derivatives(again.dx - estimate.dx)
+    gen = torch.Generator().manual_seed(1)
+    states = torch.cat([problem.X, problem.X[::7] + 0.1 * torch.randn(problem.X[::7].shape, generator=gen, dtype=D64)])
+
+    def drift(q_mean, q_covariance):
+        model.set_variational_distribution(q_mean, q_covariance)
+        model.eval()
+        with torch.no_grad():
+            return model._model_derivative(states, None, True)
+
+    with torch.no_grad():
+        y = model.regression_targets(problem.X, problem.DX, problem.U)
+        collapsed.set_optimal_variational_distribution(model, problem.X, y - bias, banded_noise=noise)
+    shifted, _ = drift(model.variational_strategy.variational_distribution.mean.detach().clone(), seen["covariance"])
+    fitted_mean, fitted_var = drift(seen["mean"], seen["covariance"])
+    _, widened_var = drift(mean, covariance)
+    expected = fitted_var + (shifted - fitted_mean).square()
+    assert torch.allclose(widened_var, expected, rtol=1e-6, atol=1e-12 * float(expected.max()))
     z = {}
-    for name, cov in (("widened", covariance), ("fitted", covariance / kappa)):
+    for name, cov in (("widened", covariance), ("fitted", seen["covariance"])):
         model.set_variational_distribution(mean, cov)
         model.eval()
         with torch.no_grad():
-            drift, variance = model.predict_derivative(X, None, return_var=True)
-        z[name] = ((drift - truth) / variance.sqrt()).square().mean(0).sqrt()
-    assert bool(((z["widened"] > 0.7) & (z["widened"] < 1.2)).all()), z
+            prediction, variance = model.predict_derivative(X, None, return_var=True)
+        z[name] = ((prediction - case.system.derivative(X, None)) / variance.sqrt()).square().mean(0).sqrt()
+    assert bool(((z["widened"] > 0.7) & (z["widened"] < 1.3)).all()), z
     assert float(z["fitted"].max()) > 1.05, z
 
 

@@ -13,8 +13,9 @@ standardisation, pre-fit and first exact fit on a thinned subset, then a
 :class:`~phs_torch.models.VariationalPHSModel` with ``num_inducing`` inducing values of H, fitted by the
 collapsed bound (:func:`~phs_torch.training.fit_collapsed`) with the banded errors-in-variables noise
 (:mod:`phs_torch.noise.banded`), in O(N) time and memory; q(v) is then widened so that the drift's posterior
-covers the time-GP's smoothing bias, which the banded error model takes as averaging out over a long trajectory
-(:func:`cover_smoothing_bias`; its factor in ``info["bias_inflation"]``).
+covers the time-GP's smoothing bias where the states carry it, which the banded error model takes as averaging
+out over a long trajectory (:func:`cover_smoothing_bias`; the mean widening of the drift's variance in
+``info["bias_inflation"]``).
 """
 
 from __future__ import annotations
@@ -252,8 +253,8 @@ _BIAS_ROWS = 20_000
 
 def cover_smoothing_bias(model: VariationalPHSModel, problem: RecipeProblem, noise: BandedNoise,
                           time_kernel: TimeKernel, window: int) -> float:
-    r"""Widen q(v) of the fitted ``model`` so that its drift posterior covers the time-GP's smoothing bias; returns
-    the factor :math:`\kappa \ge 1` of its covariance.
+    r"""Widen q(v) of the fitted ``model`` so that its drift posterior covers the time-GP's smoothing bias where
+    the states carry it; returns the mean widening :math:`\kappa \ge 1` of the drift's variance at the rows.
 
     The time-GP's posterior mean is a linear smoother S of the noisy states, so its derivatives carry the bias
     :math:`b = D S x - \dot x` besides the error its posterior covariance (the error model) describes. The bias is
@@ -262,16 +263,22 @@ def cover_smoothing_bias(model: VariationalPHSModel, problem: RecipeProblem, noi
     contracts like :math:`1/\sqrt N` and the bias stays (``experiments/variational_long_errors.py``). The bias is
     estimated by the plug-in of twicing (Tukey 1977), the estimator with the same hyperparameters applied to its
     own smoothed states, :math:`\hat b = D S \hat x - D \hat x` (standardised like the derivatives,
-    ``(N, n)``); :math:`\delta` ``(N, n)`` is the shift of the drift's posterior mean that :math:`\hat b` makes
-    (q(v) at its optimum for the targets :math:`y` and for :math:`y - \hat b`), and with the drift's posterior
-    variances :math:`v` ``(N, n)`` at the rows (at most :data:`_BIAS_ROWS` of them, evenly spaced)
+    ``(N, n)``). q(v) ``N(m, S)`` (whitened, ``(M,)``, ``(M, M)``) at its optimum for the targets :math:`y - \hat b`
+    has the mean :math:`m + \Delta m`; the drift's posterior mean is linear in m, so :math:`\Delta m` shifts it by
+    the bias's image :math:`\delta(x) = A(x)\, \Delta m` ``(n,)`` at every state x. The bias's sign and size are
+    uncertain as far as the data go (the plug-in is one estimate of it), so q(v) keeps its mean and takes the
+    shift as one more direction of its uncertainty, a rank-one term,
 
     .. math::
-        \kappa = 1 + \sum_{t,i} \delta_{t,i}^2 \Big/ \sum_{t,i} v_{t,i},
+        S \to S + \Delta m\, \Delta m^\top, \qquad
+        \mathrm{var}\, f(x) \to v(x) + \delta(x)^2 \quad (\text{each component}),
 
-    so that the mean posterior variance of the drift at the rows equals its mean squared error, variance plus the
-    squared bias. q(v)'s mean is kept and its covariance S becomes :math:`\kappa S` (H's samples widen by
-    :math:`\sqrt\kappa`). Second-order (position-only) estimates keep q(v) as fitted (``kappa = 1``)."""
+    so that the drift's posterior variance at each state is its mean squared error there, variance plus squared
+    bias: larger along the states and components where the bias is (as a heteroscedastic error model would have
+    it, Goldberg, Williams & Bishop 1998), not one factor for all. H's samples move along the bias's shift with a
+    standard normal weight. The returned :math:`\kappa = 1 + \sum_{t,i} \delta_{t,i}^2 / \sum_{t,i} v_{t,i}`
+    (at most :data:`_BIAS_ROWS` rows, evenly spaced) summarises it. Second-order (position-only) estimates keep
+    q(v) as fitted (``kappa = 1``)."""
     estimate = problem.estimate
     if estimate.order != 1 or not all(estimate.hyperparameters):
         return 1.0
@@ -286,15 +293,15 @@ def cover_smoothing_bias(model: VariationalPHSModel, problem: RecipeProblem, noi
     mean, covariance = q.mean.detach().clone(), q.covariance_matrix.detach().clone()
     training = model.training
     with torch.no_grad():
-        y = model.regression_targets(X, DX, U)
-        set_optimal_variational_distribution(model, X, y - bias, banded_noise=noise)
-        model.eval()
-        shifted = model._model_derivative(X[rows], None)
-        model.set_variational_distribution(mean, covariance)
         model.eval()
         drift, variance = model._model_derivative(X[rows], None, True)
-        kappa = 1.0 + float((drift - shifted).square().sum() / variance.sum().clamp_min(1e-300))
-        model.set_variational_distribution(mean, kappa * covariance)
+        y = model.regression_targets(X, DX, U)
+        set_optimal_variational_distribution(model, X, y - bias, banded_noise=noise)
+        shift = model.variational_strategy.variational_distribution.mean.detach() - mean  # (M,)
+        model.set_variational_distribution(mean, covariance + shift[:, None] * shift[None, :])
+        model.eval()
+        widened = model._model_derivative(X[rows], None, True)[1]
+        kappa = float(widened.sum() / variance.sum().clamp_min(1e-300))
     model.train(training)
     return kappa
 
