@@ -47,8 +47,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from phs_torch.derivatives import estimate_derivatives_matern, estimate_with_error_model  # noqa: E402
 from phs_torch.noise import BandedNoise  # noqa: E402
 from phs_torch.systems.suite import SUITE_CASES, get_suite_case  # noqa: E402
-from phs_torch.training.collapsed import set_optimal_variational_distribution  # noqa: E402
-from phs_torch.training.identify import _collapsed_from_two_starts, _stacked_inputs, cover_smoothing_bias  # noqa: E402
+from phs_torch.training.collapsed import collapsed_bound, set_optimal_variational_distribution  # noqa: E402
+from phs_torch.training.identify import (  # noqa: E402
+    _collapsed_from_two_starts,
+    _stacked_inputs,
+    _total_bound,
+    cover_smoothing_bias,
+)
+from phs_torch.training.laplace import laplace_structure  # noqa: E402
 from phs_torch.training.recipe import (  # noqa: E402
     coarse_fit,
     entry_values,
@@ -183,6 +189,43 @@ def main() -> None:
     print(f"plug-in bias correction (twicing): derivative error RMS {rms(corrected - DX_true)}, drift error RMS "
           f"{rms(m - f_true)}, z RMS {rms((m - f_true) / v.sqrt())}; the factor of cover_smoothing_bias per component "
           f"{[round(float(k), 2) for k in 1 + (mean - m).square().sum(0) / var.sum(0)]}")
+
+    # the entries: their Laplace std, and the shift the plug-in bias makes in them to first order
+    # (-H^{-1} times the gradient of the total bound with the corrected targets, at the fitted raw parameters)
+    drift_posterior(model, X, y, noise)
+    posterior = laplace_structure(model, _total_bound(model, problem, noise))
+    params = dict(model.structure.named_parameters())
+    raw = [params[name] for name in posterior.names]
+    with torch.enable_grad():
+        loss = -collapsed_bound(model, X, model.regression_targets(X, corrected, problem.U), banded_noise=noise) * X.numel()
+        gradient = torch.cat([g.reshape(-1) for g in torch.autograd.grad(loss, raw)])
+    step = -(posterior.covariance @ gradient)
+    fitted = _entries(case, structure)
+    sizes = [p.numel() for p in raw]
+    with torch.no_grad():
+        for p, d in zip(raw, step.split(sizes)):
+            p.add_(d.reshape(p.shape))
+        shifted = _entries(case, structure)
+        for p, d in zip(raw, step.split(sizes)):
+            p.sub_(d.reshape(p.shape))
+    stds = {}
+    gen = torch.Generator().manual_seed(0)
+    draws = posterior.mean + torch.randn(400, posterior.mean.numel(), generator=gen, dtype=X.dtype) @ torch.linalg.cholesky(posterior.covariance).T
+    values = []
+    with torch.no_grad():
+        for draw in draws:
+            for p, d in zip(raw, draw.split(sizes)):
+                p.copy_(d.reshape(p.shape))
+            values.append(_entries(case, structure))
+        for p, d in zip(raw, posterior.mean.split(sizes)):
+            p.copy_(d.reshape(p.shape))
+    for k in fitted:
+        stds[k] = float(torch.tensor([v[k] for v in values], dtype=X.dtype).std())
+    print("entries: fitted, true, Laplace std (of 400 draws), z, first-order shift by the plug-in bias's correction")
+    for k in fitted:
+        true = case.true_entries[k]
+        print(f"  {k}: {fitted[k]:.5g} (true {true:.5g}), std {stds[k]:.3g}, z {(fitted[k] - true) / max(stds[k], 1e-300):.2f}, "
+              f"corrected {shifted[k]:.5g}")
 
     drift_posterior(model, X, y, noise)  # q(v) at its optimum again, then widened as identify does
     kappa = cover_smoothing_bias(model, problem, noise, "matern52", 256)

@@ -293,7 +293,8 @@ def test_identify_variational_widens_its_drift_posterior_to_cover_the_smoothing_
     sizeable part of its derivative error): q(v) widened by the plug-in bias keeps its mean and gains a rank-one
     covariance term; at every state (the training states and states off them) the drift's posterior variance grows
     by the square of the shift that the plug-in bias makes in its mean (recomputed here from its definition:
-    q(v)'s optimum for the targets less the bias); its errors against the true vector field are then about its std
+    q(v)'s optimum for the targets less the twiced plug-in, the estimator applied to its smoothed states and to
+    theirs); its errors against the true vector field are then about its std
     (RMS z near 1, both components), while q(v) as fitted is narrower than its errors."""
     identify_module = importlib.import_module("phs_torch.training.identify")  # (the package exports the function)
     seen = {}
@@ -323,10 +324,12 @@ def test_identify_variational_widens_its_drift_posterior_to_cover_the_smoothing_
     # the shift of the drift's posterior mean that the plug-in bias makes, from its definition
     problem, noise = seen["problem"], seen["noise"]
     estimate = problem.estimate
-    again, _ = estimate_derivatives_matern(estimate.split(estimate.t), estimate.split(estimate.x_smooth),
-                                           kind=seen["time_kernel"], window=seen["window"],
-                                           band=noise.band.shape[1] - 1, hyperparameters=estimate.hyperparameters)
-    bias = problem.standardisation.derivatives(again.dx - estimate.dx)
+    options = dict(kind=seen["time_kernel"], window=seen["window"], band=noise.band.shape[1] - 1,
+                   hyperparameters=estimate.hyperparameters)
+    times = estimate.split(estimate.t)
+    once, _ = estimate_derivatives_matern(times, estimate.split(estimate.x_smooth), **options)
+    twice, _ = estimate_derivatives_matern(times, once.split(once.x_smooth), **options)
+    bias = problem.standardisation.derivatives(2 * (once.dx - estimate.dx) - (twice.dx - once.dx))
     gen = torch.Generator().manual_seed(1)
     states = torch.cat([problem.X, problem.X[::7] + 0.1 * torch.randn(problem.X[::7].shape, generator=gen, dtype=D64)])
 

@@ -262,15 +262,18 @@ def cover_smoothing_bias(model: VariationalPHSModel, problem: RecipeProblem, noi
     while the banded error model takes errors more than w lags apart as independent: the drift's posterior
     contracts like :math:`1/\sqrt N` and the bias stays (``experiments/variational_long_errors.py``). The bias is
     estimated by the plug-in of twicing (Tukey 1977), the estimator with the same hyperparameters applied to its
-    own smoothed states, :math:`\hat b = D S \hat x - D \hat x` (standardised like the derivatives,
-    ``(N, n)``). q(v) ``N(m, S)`` (whitened, ``(M,)``, ``(M, M)``) at its optimum for the targets :math:`y - \hat b`
-    has the mean :math:`m + \Delta m`; the drift's posterior mean is linear in m, so :math:`\Delta m` shifts it by
+    own smoothed states, :math:`\hat b_1 = D S (S - I) x`, whose mean :math:`D S (S - I) x_\mathrm{true}` differs
+    from b by :math:`D (S - I)^2 x_\mathrm{true}`; twicing the plug-in itself,
+    :math:`\hat b = 2 \hat b_1 - \hat b_2` with :math:`\hat b_2 = D S (S - I) S x` (the estimator applied once
+    more), has the mean :math:`D (S - I)(I - (I - S)^2) x_\mathrm{true}`, short by a term of third order in
+    :math:`I - S` (standardised like the derivatives, ``(N, n)``). q(v) ``N(m, C)`` (whitened, ``(M,)``,
+    ``(M, M)``) at its optimum for the targets :math:`y - \hat b` has the mean :math:`m + \Delta m`; the drift's posterior mean is linear in m, so :math:`\Delta m` shifts it by
     the bias's image :math:`\delta(x) = A(x)\, \Delta m` ``(n,)`` at every state x. The bias's sign and size are
     uncertain as far as the data go (the plug-in is one estimate of it), so q(v) keeps its mean and takes the
     shift as one more direction of its uncertainty, a rank-one term,
 
     .. math::
-        S \to S + \Delta m\, \Delta m^\top, \qquad
+        C \to C + \Delta m\, \Delta m^\top, \qquad
         \mathrm{var}\, f(x) \to v(x) + \delta(x)^2 \quad (\text{each component}),
 
     so that the drift's posterior variance at each state is its mean squared error there, variance plus squared
@@ -282,12 +285,17 @@ def cover_smoothing_bias(model: VariationalPHSModel, problem: RecipeProblem, noi
     estimate = problem.estimate
     if estimate.order != 1 or not all(estimate.hyperparameters):
         return 1.0
-    again, _ = estimate_derivatives_matern(estimate.split(estimate.t), estimate.split(estimate.x_smooth),
-                                           kind=time_kernel, window=window, band=noise.band.shape[1] - 1,
-                                           hyperparameters=estimate.hyperparameters)
+    times = estimate.split(estimate.t)
+    smoothed = [estimate]  # the estimator applied to the data, to its smoothed states, to theirs
+    for _ in range(2):
+        again, _ = estimate_derivatives_matern(times, smoothed[-1].split(smoothed[-1].x_smooth), kind=time_kernel,
+                                               window=window, band=noise.band.shape[1] - 1,
+                                               hyperparameters=estimate.hyperparameters)
+        smoothed.append(again)
     X = problem.X.to(model.inducing_points)
     DX, U = problem.DX.to(X), None if problem.U is None else problem.U.to(X)
-    bias = problem.standardisation.derivatives(again.dx.to(X) - estimate.dx.to(X))
+    first, second = (smoothed[k + 1].dx.to(X) - smoothed[k].dx.to(X) for k in range(2))
+    bias = problem.standardisation.derivatives(2 * first - second)
     rows = torch.linspace(0, X.shape[0] - 1, min(X.shape[0], _BIAS_ROWS), device=X.device).round().long()
     q = model.variational_strategy.variational_distribution
     mean, covariance = q.mean.detach().clone(), q.covariance_matrix.detach().clone()
