@@ -21,8 +21,13 @@ true vector field f and true derivatives, in standardised units:
   on the rest of the residual;
 * **a plug-in bias correction** (twicing, Tukey 1977): the estimator applied to its own smoothed states,
   :math:`\\hat b = \\hat{\\dot x}[\\hat x] - \\hat{\\dot x}`, subtracted from the derivatives; the drift error
-  and z with those targets; and q(v) widened by the last step of ``identify(model="variational")``
-  (:func:`~phs_torch.training.identify.cover_smoothing_bias`): its factor and z.
+  and z with those targets;
+* **the entries**: their Laplace standard deviations (the total collapsed bound's Hessian in the raw J/R
+  parameters, carried to the entries by 400 draws), their z against the truth, and the shift the plug-in
+  correction of the derivatives makes in them to first order (:math:`-H^{-1} g`, g the bound's gradient with the
+  corrected targets);
+* and q(v) widened by the last step of ``identify(model="variational")``
+  (:func:`~phs_torch.training.identify.cover_smoothing_bias`): its mean widening of the drift's variance and z.
 
 Run:  python experiments/variational_long_errors.py --system duffing --longer 20   [--threads 1]
 """
