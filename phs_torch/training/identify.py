@@ -267,8 +267,9 @@ def cover_smoothing_bias(model: VariationalPHSModel, problem: RecipeProblem, noi
     :math:`\hat b = 2 \hat b_1 - \hat b_2` with :math:`\hat b_2 = D S (S - I) S x` (the estimator applied once
     more), has the mean :math:`D (S - I)(I - (I - S)^2) x_\mathrm{true}`, short by a term of third order in
     :math:`I - S` (standardised like the derivatives, ``(N, n)``). q(v) ``N(m, C)`` (whitened, ``(M,)``,
-    ``(M, M)``) at its optimum for the targets :math:`y - \hat b` has the mean :math:`m + \Delta m`; the drift's posterior mean is linear in m, so :math:`\Delta m` shifts it by
-    the bias's image :math:`\delta(x) = A(x)\, \Delta m` ``(n,)`` at every state x. The bias's sign and size are
+    ``(M, M)``) at its optimum for the targets :math:`y - \hat b` has the mean :math:`m + \Delta m`; the drift's
+    posterior mean is linear in m, so :math:`\Delta m` shifts it by the bias's image
+    :math:`\delta(x) = A(x)\, \Delta m` ``(n,)`` at every state x. The bias's sign and size are
     uncertain as far as the data go (the plug-in is one estimate of it), so q(v) keeps its mean and takes the
     shift as one more direction of its uncertainty, a rank-one term,
 
