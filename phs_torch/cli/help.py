@@ -82,7 +82,7 @@ Model (--model.class_path, --model.init_args.*):
   --model.class_path C       phs_torch.lightning.ExactPHSLightningModule (exact GP, L-BFGS) or
                              phs_torch.lightning.VariationalPHSLightningModule (inducing points, minibatch ELBO)
   --model.init_args.structure SPEC   J, R, G (below); e.g. "{{n: 2, J: [[0, 1], [-1, 0]], G: [[0], [1]]}}"
-  exact:        --model.init_args.max_iter N (L-BFGS iterations per epoch), .lr, .tolerance,
+  exact:        --model.init_args.max_iter N (L-BFGS iterations per epoch), .lr, .tolerance, .tolerance_nats,
                 .derivative_noise true|false, .learn_additional_noise true|false
   variational:  --model.init_args.num_inducing M, .lr, .natural_lr, .schedule cosine|constant,
                 .variational_distribution natural|cholesky, .warm_start_points K

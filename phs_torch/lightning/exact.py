@@ -38,14 +38,17 @@ from ..data import PHSData
 from ..errors import ConfigError
 from ..models import ExactPHSModel
 from ..training import (
+    LBFGSMemory,
     coarse_fit,
     entry_values,
     exact_mll_loss,
+    final_tolerance,
     hamiltonian_base_kernel,
     lbfgs,
     marginal_closure,
     prefit_start,
     recipe_model,
+    warm_start_lbfgs,
 )
 from .base import PHSLightningModule
 from .one_recipe import check_recipe_settings, recipe_problem
@@ -65,6 +68,9 @@ class ExactPHSLightningModule(PHSLightningModule):
         recipe: ``"robust"`` (default, the one recipe: see the module doc) or ``"paper"``.
         lr, max_iter, tolerance, history_size: L-BFGS settings (those of :func:`fit_exact`); ``max_iter`` and
             ``tolerance`` also for the robust recipe's first fit.
+        tolerance_nats: the robust recipe's training steps stop once an L-BFGS iteration changes the total log
+            marginal likelihood by less than this (:func:`~phs_torch.training.final_tolerance`); their first step
+            starts from the first fit's curvature pairs (as :func:`~phs_torch.training.identify` does).
         start: ``"prefit"`` (default: the polynomial-H pre-fit of the training data) or ``"given"`` (the
             structure spec's values; the robust recipe still runs the pre-fit for its warnings and Jacobian).
         noise: the robust recipe's noise model, ``"errors_in_variables"`` (default), ``"derivatives"`` or
@@ -91,6 +97,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         lr: float = 1.0,
         max_iter: int = 200,
         tolerance: float = 1e-9,
+        tolerance_nats: float = 1e-3,
         history_size: int = 50,
         start: Literal["given", "prefit"] = "prefit",
         noise: Literal["errors_in_variables", "derivatives", "diagonal"] = "errors_in_variables",
@@ -107,11 +114,14 @@ class ExactPHSLightningModule(PHSLightningModule):
             raise ConfigError(f"model.max_iter: must be a positive int; got {max_iter}")
         if lr <= 0:
             raise ConfigError(f"model.lr: must be positive; got {lr}")
+        if not tolerance_nats >= 0:
+            raise ConfigError(f"model.tolerance_nats: must be >= 0; got {tolerance_nats}")
         self.refine_settings = refine_settings(refine, recipe)
         self.save_hyperparameters()
         self.automatic_optimization = False  # one L-BFGS step per epoch, driven by training_step
         self.evaluations = 0  # loss evaluations in this process: the first fit's and the training steps'
         self.first_fit_evaluations = 0
+        self._first_fit_memory: LBFGSMemory | None = None  # the first fit's curvature pairs, for the first step
 
     @property
     def needs_error_model(self) -> bool:
@@ -140,13 +150,14 @@ class ExactPHSLightningModule(PHSLightningModule):
             return
         hp, model, recipe = self.hparams, self._require_model(), self._recipe_state
         problem = recipe["problem"]
-        state, jacobian, evaluations = coarse_fit(problem, model.data_structure, recipe["jacobian"],
-                                                  coarse_points=hp.coarse_points, max_iter=hp.max_iter,
-                                                  tolerance=hp.tolerance, hamiltonian_kernel=hp.hamiltonian_kernel)
+        state, jacobian, evaluations, memory = coarse_fit(problem, model.data_structure, recipe["jacobian"],
+                                                          coarse_points=hp.coarse_points, max_iter=hp.max_iter,
+                                                          tolerance=hp.tolerance, hamiltonian_kernel=hp.hamiltonian_kernel)
         model.likelihood.set_covariance(problem.noise_covariance(jacobian))
         model.load_state_dict(state, strict=False)
         self.evaluations += evaluations
         self.first_fit_evaluations = evaluations
+        self._first_fit_memory = memory
 
     def checkpoint_payload(self) -> dict[str, Any]:
         return self._require_model().training_payload()
@@ -180,8 +191,11 @@ class ExactPHSLightningModule(PHSLightningModule):
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         hp = self.hparams
-        params = [p for p in self._require_model().parameters() if p.requires_grad]
-        return lbfgs(params, max_iter=hp.max_iter, tolerance=hp.tolerance, lr=hp.lr, history_size=hp.history_size)
+        model = self._require_model()
+        params = [p for p in model.parameters() if p.requires_grad]
+        tolerance = hp.tolerance if self.recipe != "robust" else \
+            final_tolerance(hp.tolerance, hp.get("tolerance_nats", 0.0), model.train_targets.numel())
+        return lbfgs(params, max_iter=hp.max_iter, tolerance=tolerance, lr=hp.lr, history_size=hp.history_size)
 
     def _progress_enabled(self) -> bool:
         return self._trainer is not None and self.trainer.progress_bar_callback is not None and self.trainer.is_global_zero
@@ -198,6 +212,10 @@ class ExactPHSLightningModule(PHSLightningModule):
         lbfgs_state = optimizer.optimizer
         max_eval = lbfgs_state.defaults["max_eval"]
         state = lbfgs_state.state[lbfgs_state.param_groups[0]["params"][0]]
+        if self._first_fit_memory is not None and not state.get("n_iter", 0):  # (the first step after the first fit)
+            warm_start_lbfgs(lbfgs_state, self._first_fit_memory)
+            self._first_fit_memory = None
+            self._iteration_offset = 1  # (the warm start counts as torch's first iteration)
         before = int(state.get("n_iter", 0))  # torch's L-BFGS counts iterations over all its steps
         bar = EvaluationBar(self.hparams.max_iter, f"L-BFGS step {self.current_epoch + 1}", enabled=self._progress_enabled(),
                             iterations=lambda: int(state.get("n_iter", 0)) - before)
@@ -207,11 +225,17 @@ class ExactPHSLightningModule(PHSLightningModule):
             bar.update(float(loss.detach()))
 
         closure = marginal_closure(model, optimizer.zero_grad, self.manual_backward, exact_mll_loss, record)
+        warm = getattr(self, "_iteration_offset", 0) and before == 1
         try:
             loss = optimizer.step(closure=closure)
+            if warm and bar.evaluations == 1:  # the pairs predicted no decrease at the start: from -g (as fit_exact)
+                state.clear()
+                before = 0
+                self._iteration_offset = 0
+                loss = optimizer.step(closure=closure)
         finally:
             bar.close()
-        self.iterations = int(state.get("n_iter", 0))
+        self.iterations = int(state.get("n_iter", 0)) - getattr(self, "_iteration_offset", 0)
         self.converged = self.iterations - before < self.hparams.max_iter and bar.evaluations < max_eval
         return loss.detach()
 

@@ -45,7 +45,7 @@ __all__ = ["load_identification", "save_identification"]
 
 #: identify()'s options that are hyperparameters of the module the identification is saved as (info["options"])
 _MODULE_OPTIONS = {
-    ExactPHSLightningModule: ("max_iter", "tolerance", "start", "noise", "coarse_points", "degree", "warn_rel_std",
+    ExactPHSLightningModule: ("max_iter", "tolerance", "tolerance_nats", "start", "noise", "coarse_points", "degree", "warn_rel_std",
                               "disagreement"),
     VariationalPHSLightningModule: ("max_iter", "start", "noise", "coarse_points", "degree", "warn_rel_std",
                                     "disagreement", "window", "band"),

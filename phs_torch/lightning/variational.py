@@ -255,7 +255,7 @@ class VariationalPHSLightningModule(PHSLightningModule):
                 return
             model, recipe = self._require_model(), self._recipe_state
             problem = recipe["problem"]
-            state, jacobian, _ = coarse_fit(problem, model.data_structure, recipe["jacobian"],
+            state, jacobian, _, _ = coarse_fit(problem, model.data_structure, recipe["jacobian"],
                                             coarse_points=hp.coarse_points, max_iter=hp.max_iter,
                                             hamiltonian_kernel=hp.hamiltonian_kernel)
             start_hyperparameters(model, state)

@@ -17,7 +17,10 @@ from .identify import Identification, identify
 from .laplace import StructurePosterior, entry_standard_errors, laplace_structure
 from .optimizers import (
     best_of_starts,
+    LBFGSMemory,
     lbfgs,
+    lbfgs_memory,
+    warm_start_lbfgs,
     VARIATIONAL_DEFAULTS,
     VariationalDefaults,
     split_variational_parameters,
@@ -26,10 +29,12 @@ from .optimizers import (
 from .prefit import PrefitResult, prefit_start, prefit_structure, structure_parameters
 from .recipe import (
     NOISE_MODELS,
+    CoarseFit,
     RecipeProblem,
     coarse_fit,
     entry_disagreements,
     entry_values,
+    final_tolerance,
     hamiltonian_base_kernel,
     recipe_model,
     standardised_problem,
@@ -44,6 +49,8 @@ from .refine import RefineResult, ShootingWindows, refine_simulation, shooting_w
 __all__ = [
     "AT_BOUND_RTOL",
     "NOISE_MODELS",
+    "CoarseFit",
+    "LBFGSMemory",
     "RecipeProblem",
     "VARIATIONAL_DEFAULTS",
     "BasisPrior",
@@ -69,6 +76,7 @@ __all__ = [
     "entry_standard_errors",
     "entry_values",
     "exact_mll_loss",
+    "final_tolerance",
     "fit_collapsed",
     "fit_exact",
     "fit_variational",
@@ -76,6 +84,7 @@ __all__ = [
     "identify",
     "laplace_structure",
     "lbfgs",
+    "lbfgs_memory",
     "marginal_closure",
     "prefit_start",
     "prefit_structure",
@@ -90,4 +99,5 @@ __all__ = [
     "variational_elbo_loss",
     "variational_optimizers",
     "warn_at_bounds",
+    "warm_start_lbfgs",
 ]

@@ -27,7 +27,7 @@ from ..settings import exact_computations
 from ..validation import check_int, check_positive
 from .bounds import warn_at_bounds
 from ..marginal import negative_log_marginal
-from .optimizers import best_of_starts, lbfgs
+from .optimizers import LBFGSMemory, best_of_starts, lbfgs, lbfgs_memory, warm_start_lbfgs
 from .prefit import prefit_start
 from .results import FitResult, restore_best_point, warn_if_unmoved, warn_unexcited_gains
 
@@ -89,6 +89,7 @@ def fit_exact(
     check_bounds: bool = True,
     start: Literal["given", "prefit"] = "prefit",
     objective: Callable[[ExactPHSModel], Tensor] | None = None,
+    memory: LBFGSMemory | None = None,
 ) -> FitResult:
     """Fit the hyperparameters and the learnable J/R entries of ``model`` by the exact MLL.
 
@@ -111,9 +112,15 @@ def fit_exact(
             bound in 11 of 40 fits, from the pre-fit in none; on the magnet both reach the same optimum.
         objective: the loss to minimise, ``objective(model) -> ()`` in training mode (default
             :func:`exact_mll_loss`; e.g. :func:`~phs_torch.training.basis.basis_marginal_loss` with a basis).
+        memory: L-BFGS curvature pairs to start the inverse-Hessian approximation from
+            (:func:`~phs_torch.training.optimizers.warm_start_lbfgs`; e.g. the ``memory`` of a fit of the same
+            model on fewer rows, whose loss per observation has about the same curvature); None: the first step
+            is along the negative gradient (also when the pairs predict no decrease at the start, which stops a
+            warm-started L-BFGS at its first evaluation).
 
     Returns:
-        :class:`FitResult` of the best start. The model is left in eval mode.
+        :class:`FitResult` of the best start (with the L-BFGS ``memory`` at its end). The model is left in eval
+        mode.
     """
     if not isinstance(model, ExactPHSModel):
         raise TypeError(f"`model` must be an ExactPHSModel; got {type(model).__name__}")
@@ -123,6 +130,9 @@ def fit_exact(
     tolerance = check_positive(tolerance, "tolerance", allow_zero=True)
     if lr is not None:
         check_positive(lr, "lr")
+    if memory is not None and (optimizer != "lbfgs" or not isinstance(memory, LBFGSMemory)):
+        raise ValueError("`memory` must be an LBFGSMemory (a FitResult's memory) and takes optimizer='lbfgs'; got "
+                         f"{type(memory).__name__} with optimizer={optimizer!r}")
     if start not in ("given", "prefit"):
         raise ValueError(f"`start` must be 'given' or 'prefit'; got {start!r}")
     warn_unexcited_gains(model.structure, model.train_u)
@@ -131,7 +141,8 @@ def fit_exact(
     if starts:
         result = best_of_starts(model, starts, lambda m: fit_exact(m, optimizer=optimizer, max_iter=max_iter, lr=lr,
                                                                    tolerance=tolerance, progress=progress,
-                                                                   check_bounds=False, start="given", objective=objective))
+                                                                   check_bounds=False, start="given", objective=objective,
+                                                                   memory=memory))
         if check_bounds:
             warn_at_bounds(model.structure)
         return result
@@ -154,7 +165,12 @@ def fit_exact(
     try:
         if optimizer == "lbfgs":
             opt: torch.optim.Optimizer = lbfgs(params, max_iter=max_iter, tolerance=tolerance, lr=1.0 if lr is None else lr)
+            if memory is not None:
+                warm_start_lbfgs(opt, memory)
             opt.step(closure)
+            if memory is not None and len(losses) == 1:  # the pairs predicted no decrease at the start: from -g
+                opt = lbfgs(params, max_iter=max_iter, tolerance=tolerance, lr=1.0 if lr is None else lr)
+                opt.step(closure)
         else:
             opt = torch.optim.Adam(params, lr=0.05 if lr is None else lr)
             for _ in range(max_iter):
@@ -171,4 +187,5 @@ def fit_exact(
     with torch.no_grad():
         final = float(loss_of(model.train()))
     model.eval()
-    return FitResult(loss=final, losses=losses, evaluations=len(losses), seconds=time.perf_counter() - start)
+    return FitResult(loss=final, losses=losses, evaluations=len(losses), seconds=time.perf_counter() - start,
+                     memory=lbfgs_memory(opt) if optimizer == "lbfgs" else None)

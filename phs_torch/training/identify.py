@@ -50,6 +50,7 @@ from .recipe import (
     coarse_fit,
     entry_disagreements,
     entry_values,
+    final_tolerance,
     recipe_model,
     standardised_problem,
     start_entries,
@@ -60,7 +61,7 @@ __all__ = ["Identification", "identify"]  # (Identification lives in .identifica
 
 
 def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: int = 4, coarse_points: int = 150,
-             max_iter: int = 200, tolerance: float = 1e-9, warn_rel_std: float = 0.25, disagreement: float = 3.0,
+             max_iter: int = 200, tolerance: float = 1e-9, tolerance_nats: float = 1e-3, warn_rel_std: float = 0.25, disagreement: float = 3.0,
              time_kernel: TimeKernel = "matern52", noise: NoiseModel = "errors_in_variables", start: Literal["prefit", "given"] = "prefit",
              iterate: bool = True, basis_degree: int | None = None, basis_variance: float = 1e4,
              learn_basis_variance: bool = False, noise_scale: Literal["fixed", "learned"] = "fixed",
@@ -76,7 +77,10 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         u: inputs at the observation times, ``(N, m)`` or a list of ``(N_k, m)``; None without input.
         degree: polynomial degree of the pre-fit's H.
         coarse_points: rows of the first fit (whose vector field's Jacobian enters the noise).
-        max_iter, tolerance: L-BFGS budget and stopping tolerance of each fit.
+        max_iter, tolerance: L-BFGS budget and stopping tolerance (of the loss per observation) of each fit.
+        tolerance_nats: the exact fit on all rows stops once an L-BFGS iteration changes the total log marginal
+            likelihood by less than this (:func:`~phs_torch.training.recipe.final_tolerance`); it starts from the
+            first fit's values and L-BFGS curvature pairs.
         warn_rel_std: warn about entries whose pre-fit relative standard error exceeds this.
         disagreement: warn when the GP fit and the pre-fit of an entry differ by more than this factor.
         dx, dx_var: measured derivatives (like ``x``; ``G(x) u`` not subtracted) and their variances (None: exact,
@@ -133,6 +137,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             stage[0] = now
 
     coarse_points = check_int(coarse_points, "coarse_points", minimum=10)
+    tolerance_nats = check_positive(tolerance_nats, "tolerance_nats", allow_zero=True)
     if time_kernel not in TIME_KERNELS:
         raise ValueError(f"`time_kernel` must be 'matern52', 'matern72' or 'se'; got {time_kernel!r}")
     if noise not in NOISE_MODELS:
@@ -162,7 +167,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
                          "place of the basis functions (`basis_degree` must be None with it)")
     U = _stacked_inputs(t, u, structure.m)  # checked before the (seconds-long) derivative estimation
     info: dict[str, Any] = {  # the settings a checkpoint keeps as its module's hyperparameters, the inputs' range
-        "options": dict(max_iter=max_iter, tolerance=tolerance, start=start, noise=noise, coarse_points=coarse_points,
+        "options": dict(max_iter=max_iter, tolerance=tolerance, tolerance_nats=tolerance_nats, start=start, noise=noise, coarse_points=coarse_points,
                         degree=degree, warn_rel_std=warn_rel_std, disagreement=disagreement, window=window, band=band,
                         time_kernel=time_kernel, hamiltonian_kernel=hamiltonian_kernel, model=model),
         "input_range": None if U is None else {"low": U.amin(0).tolist(), "high": U.amax(0).tolist()},
@@ -184,7 +189,7 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         if basis_degree is not None:
             prior = BasisPrior(PolynomialBasis(X.mean(0), X.std(0), basis_degree).to(X.device), basis_variance, learn_basis_variance)
         options = dict(noise_scale=noise_scale, hamiltonian_kernel=hamiltonian_kernel, hamiltonian_mean=hamiltonian_mean)
-        state, jacobian, evaluations = coarse_fit(problem, structure, prefit.jacobian, coarse_points=coarse_points,
+        state, jacobian, evaluations, memory = coarse_fit(problem, structure, prefit.jacobian, coarse_points=coarse_points,
                                                   max_iter=max_iter, tolerance=tolerance, prior=prior, iterate=iterate,
                                                   **options)
         done(f"coarse fit on {min(coarse_points, problem.num_points)} points: {evaluations} evaluations")
@@ -204,7 +209,8 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             fitted = recipe_model(problem, structure, jacobian, **options)
             objective = attach_basis_prior(fitted, prior)
             fitted.load_state_dict(state, strict=False)
-            fit = fit_exact(fitted, max_iter=max_iter, tolerance=tolerance, start="given", objective=objective)
+            fit = fit_exact(fitted, max_iter=max_iter, start="given", objective=objective, memory=memory,
+                            tolerance=final_tolerance(tolerance, tolerance_nats, fitted.train_targets.numel()))
         if prior is not None:
             condition_on_basis(fitted, prior)
             del fitted.basis_prior  # the fitted variances live on in the weights' posterior covariance

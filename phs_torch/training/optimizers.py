@@ -3,6 +3,10 @@ r"""The optimisers of every fit of this package.
 * **L-BFGS** (:func:`lbfgs`), the settings of every full-batch fit (exact MLL, collapsed bound, the Lightning
   modules): strong-Wolfe line search, ``max_eval = ceil(1.25 max_iter)``, a gradient tolerance of 1e-9 and a
   history of 50 pairs.
+* **Warm starts of L-BFGS** (:class:`LBFGSMemory`, :func:`lbfgs_memory`, :func:`warm_start_lbfgs`): the curvature
+  pairs of one run start the inverse-Hessian approximation of the next, on the same parameters (the one recipe's
+  fit on all rows starts from its first fit's pairs); torch.optim.LBFGS keeps its pairs in its state, and these
+  functions read and set them there.
 * **Multi-start** (:func:`best_of_starts`): type-II maximum likelihood for GP-PHS models has local optima (the
   best known is r = 0, where the dissipation is explained away as noise); fitting from several values of the J/R
   entries and the signal variance and keeping the lowest final loss is the usual remedy, which neither gpytorch
@@ -28,7 +32,8 @@ from torch import Tensor, nn
 
 from ..models import VariationalPHSModel
 
-__all__ = ["VARIATIONAL_DEFAULTS", "VariationalDefaults", "best_of_starts", "lbfgs", "split_variational_parameters",
+__all__ = ["VARIATIONAL_DEFAULTS", "LBFGSMemory", "VariationalDefaults", "best_of_starts", "lbfgs", "lbfgs_memory",
+           "warm_start_lbfgs", "split_variational_parameters",
            "variational_optimizers"]
 
 
@@ -46,6 +51,58 @@ def lbfgs(params: Iterable[torch.Tensor], *, max_iter: int, tolerance: float, lr
         history_size=history_size,
         line_search_fn="strong_wolfe",
     )
+
+
+@dataclass(frozen=True)
+class LBFGSMemory:
+    r"""The curvature pairs of an L-BFGS run: the steps :math:`s_i = x_{i+1} - x_i` and gradient changes
+    :math:`y_i = g_{i+1} - g_i` ``(P,)`` each (flat, in the order of the optimiser's parameters; oldest first) and
+    the scale :math:`\gamma = s^\top y / y^\top y` of the initial inverse Hessian :math:`H^0 = \gamma I` of the
+    last pair (Nocedal & Wright 2006, Numerical Optimization, Sec. 7.2, eq. 7.20)."""
+
+    steps: tuple[Tensor, ...]
+    gradient_changes: tuple[Tensor, ...]
+    scale: float
+
+    def __len__(self) -> int:
+        return len(self.steps)
+
+
+def lbfgs_memory(optimizer: torch.optim.LBFGS) -> LBFGSMemory | None:
+    """The curvature pairs ``optimizer`` holds after its steps (None before any pair was stored)."""
+    if not isinstance(optimizer, torch.optim.LBFGS):
+        raise TypeError(f"`optimizer` must be a torch.optim.LBFGS; got {type(optimizer).__name__}")
+    state = optimizer.state[optimizer.param_groups[0]["params"][0]]
+    steps, changes = state.get("old_stps"), state.get("old_dirs")
+    if not steps:
+        return None
+    return LBFGSMemory(tuple(s.detach().clone() for s in steps), tuple(y.detach().clone() for y in changes),
+                       float(state["H_diag"]))
+
+
+def warm_start_lbfgs(optimizer: torch.optim.LBFGS, memory: LBFGSMemory) -> None:
+    r"""Start the fresh ``optimizer``'s inverse-Hessian approximation from ``memory`` (of a run on parameters of the
+    same sizes, in the same order): its first direction is then :math:`-H g` by the two-loop recursion over the
+    pairs (Nocedal & Wright 2006, Algorithm 7.4) instead of :math:`-g`, with the unit step; its own pairs are added
+    to them as it goes (the oldest dropped beyond its history size).
+
+    torch.optim.LBFGS stores its pairs, the scale, the last direction ``d`` and step ``t`` and the last gradient
+    in its state; a zero last step makes its first update store no pair (:math:`s^	op y = 0`)."""
+    if not isinstance(optimizer, torch.optim.LBFGS):
+        raise TypeError(f"`optimizer` must be a torch.optim.LBFGS; got {type(optimizer).__name__}")
+    group = optimizer.param_groups[0]
+    state = optimizer.state[group["params"][0]]
+    if state.get("n_iter", 0):
+        raise ValueError("`optimizer` has taken steps already; warm-start a fresh one")
+    like = torch.cat([p.detach().reshape(-1) for p in group["params"]])
+    if any(s.shape != like.shape or y.shape != like.shape for s, y in zip(memory.steps, memory.gradient_changes)):
+        raise ValueError(f"`memory`: its pairs must have the optimizer's {like.numel()} parameters; got "
+                         f"{sorted({s.numel() for s in memory.steps})}")
+    keep = memory.steps[-group["history_size"]:], memory.gradient_changes[-group["history_size"]:]
+    zero = torch.zeros_like(like)
+    state.update(n_iter=1, d=zero, t=1.0, prev_flat_grad=zero.clone(), prev_loss=None, H_diag=memory.scale,
+                 old_stps=[s.to(like).clone() for s in keep[0]], old_dirs=[y.to(like).clone() for y in keep[1]],
+                 ro=[1.0 / float(y.to(like).dot(s.to(like))) for s, y in zip(*keep)])
 
 
 class _Result(Protocol):

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
 from gpytorch.kernels import Kernel, MaternKernel, ScaleKernel
@@ -44,9 +44,10 @@ from ..noise import (
 from ..structure import PHSStructure, Standardisation, StandardisedStructure, entry_labels, standardisation_from_data
 from .basis import BasisPrior, basis_marginal_loss, condition_on_basis
 from .exact import fit_exact
+from .optimizers import LBFGSMemory
 from .prefit import PrefitResult, field_jacobian, prefit_structure, structure_parameters
 
-__all__ = ["NOISE_MODELS", "NoiseModel", "RecipeProblem", "attach_basis_prior", "coarse_fit", "entry_disagreements", "entry_values",
+__all__ = ["NOISE_MODELS", "CoarseFit", "NoiseModel", "RecipeProblem", "attach_basis_prior", "coarse_fit", "entry_disagreements", "entry_values", "final_tolerance",
            "hamiltonian_base_kernel", "recipe_model", "standardised_problem", "start_entries", "start_hyperparameters", "variational_recipe_model"]
 
 NoiseModel = Literal["errors_in_variables", "derivatives", "diagonal"]
@@ -232,27 +233,47 @@ def start_hyperparameters(model: VariationalPHSModel, start: dict[str, Tensor]) 
                               and k[len(prefix):] in own and own[k[len(prefix):]].shape == v.shape}, strict=False)
 
 
+class CoarseFit(NamedTuple):
+    """The outcome of :func:`coarse_fit`: its ``state_dict`` (to start the fit on all rows from), the Jacobian
+    ``(N, n, n)`` of its vector field at all states (with ``iterate`` and the errors-in-variables noise; else the
+    ``jacobian`` given), its loss evaluations and its L-BFGS curvature pairs (``memory``, the start of the
+    inverse-Hessian approximation of the fit on all rows: the model's parameters are the same and its loss per
+    observation has about the same curvature)."""
+
+    state: dict[str, Tensor]
+    jacobian: Tensor | None
+    evaluations: int
+    memory: LBFGSMemory | None
+
+
 def coarse_fit(problem: RecipeProblem, structure: PHSStructure, jacobian: Tensor | None, *, coarse_points: int = 150,
                max_iter: int = 200, tolerance: float = 1e-9, noise_scale: Literal["fixed", "learned"] = "fixed",
                hamiltonian_kernel: RadialKind = "se", prior: BasisPrior | None = None,
                iterate: bool = True, hamiltonian_mean: Callable[[Tensor], Tensor] | None = None,
-               ) -> tuple[dict[str, Tensor], Tensor | None, int]:
+               ) -> CoarseFit:
     """Step 4's first fit: the model on at most ``coarse_points`` rows from the pre-fit's ``jacobian``, fitted by
     the exact marginal likelihood (``structure``'s entries are fitted in place; with a basis ``prior`` its
-    marginal likelihood, :func:`~phs_torch.training.basis.basis_marginal_loss`). Returns its ``state_dict`` (to
-    start the fit on all rows from), the Jacobian of its vector field at all states (with ``iterate`` and the
-    errors-in-variables noise; else ``jacobian`` as given) and its loss evaluations."""
+    marginal likelihood, :func:`~phs_torch.training.basis.basis_marginal_loss`). Returns a :class:`CoarseFit`."""
     first = recipe_model(problem, structure, jacobian, problem.thinned_rows(coarse_points), noise_scale=noise_scale,
                          hamiltonian_kernel=hamiltonian_kernel, hamiltonian_mean=hamiltonian_mean)
     objective = attach_basis_prior(first, prior)
-    evaluations = fit_exact(first, max_iter=max_iter, tolerance=tolerance, check_bounds=False, start="given",
-                            objective=objective).evaluations
+    fit = fit_exact(first, max_iter=max_iter, tolerance=tolerance, check_bounds=False, start="given", objective=objective)
     state = dict(first.state_dict())
     if iterate and problem.noise == "errors_in_variables":  # (the other noise models use no Jacobian)
         if prior is not None:
             condition_on_basis(first, prior)
         jacobian = field_jacobian(first._model_drift, problem.X)
-    return state, jacobian, evaluations
+    return CoarseFit(state, jacobian, fit.evaluations, fit.memory)
+
+
+def final_tolerance(tolerance: float, tolerance_nats: float, outputs: int) -> float:
+    r"""The L-BFGS tolerance per observation of the fit on all rows: ``tolerance`` or, when larger,
+    ``tolerance_nats / outputs``, so that the fit stops once an iteration changes the total log marginal likelihood
+    (or the quadratic model predicts it to change) by less than ``tolerance_nats``. A change of :math:`\delta` nats
+    near the optimum is a step of about :math:`\sqrt{2\delta}` standard errors of the parameters (the log
+    likelihood falls by 1/2 at one standard error of the asymptotic normal approximation), so 1e-3 nats stops well
+    inside the statistical precision of every entry whatever the number of observations."""
+    return max(tolerance, tolerance_nats / outputs)
 
 
 def attach_basis_prior(model: ExactPHSModel, prior: BasisPrior | None) -> Callable[[ExactPHSModel], Tensor] | None:

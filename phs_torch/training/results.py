@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
+
+if TYPE_CHECKING:
+    from .optimizers import LBFGSMemory
 
 __all__ = ["FitResult", "VariationalFitResult", "restore_best_point", "unexcited_gain_messages", "warn_if_unmoved",
            "warn_unexcited_gains"]
@@ -64,12 +68,15 @@ def restore_best_point(params: list[torch.nn.Parameter], best: list[Tensor], los
 @dataclass
 class FitResult:
     """Outcome of a full-batch fit (:func:`~phs_torch.fit_exact`, :func:`~phs_torch.fit_collapsed`):
-    final loss (negative objective per observation), its history, evaluations, wall time."""
+    final loss (negative objective per observation), its history, evaluations, wall time, and an L-BFGS fit's
+    curvature pairs at its end (:class:`~phs_torch.training.optimizers.LBFGSMemory`, to warm-start another fit
+    on the same parameters; None otherwise)."""
 
     loss: float
     losses: list[float] = field(default_factory=list)
     evaluations: int = 0
     seconds: float = 0.0
+    memory: LBFGSMemory | None = None
 
 
 @dataclass
