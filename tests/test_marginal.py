@@ -80,3 +80,21 @@ def test_learned_gain_is_recovered(data) -> None:
     model = ExactPHSModel.from_data(prepare_data(d.t, d.x, u=d.u), structure)
     fit_exact(model)
     assert float(model.structure.G.matrix()[1, 0]) == pytest.approx(1.0, rel=0.1)
+
+
+def test_closed_form_hessian_equals_autograd(data) -> None:
+    """The Laplace step's closed-form Hessian in the J/R entries (one factorisation, no double backward through
+    it) equals autograd's double backward through gpytorch's marginal likelihood, for a damping and a learnable
+    interconnection entry (k = 2)."""
+    from phs_torch import SkewSymmetricMatrix
+    from phs_torch.training.laplace import marginal_hessian
+
+    structure = PHSStructure(2, J=SkewSymmetricMatrix(2, [[0.0, 1.2], [-1.2, 0.0]], learnable=True),
+                             R=DiagonalDissipation(2, [0.0, 0.3], [False, True]), G=[[0.0], [1.0]])
+    model = ExactPHSModel.from_data(data, structure)
+    params = [p for p in structure.parameters() if p.requires_grad and p.numel()]
+    assert sum(p.numel() for p in params) == 2
+    closed = marginal_hessian(model, params)
+    P = model.train_targets.numel()
+    autograd = marginal_hessian(model, params, objective=lambda: exact_mll_loss(model, fused=False) * P)
+    torch.testing.assert_close(closed, autograd, rtol=1e-9, atol=1e-9 * float(autograd.abs().max()))

@@ -1,8 +1,9 @@
 r"""Laplace approximation of the learnable J/R entries at the fitted marginal-likelihood optimum.
 
 :math:`\theta \sim \mathcal N(\hat\theta, (-\nabla^2_\theta \log p(y \mid \theta))^{-1})` over the raw
-(unconstrained) J/R parameters, the other hyperparameters at their fitted values; the Hessian by
-autograd (double backward through the Cholesky factorisation). Posterior samples can draw one J/R
+(unconstrained) J/R parameters, the other hyperparameters at their fitted values; the Hessian in closed form
+from one factorisation (:func:`marginal_hessian_closed_form`), or by autograd for an objective or targets that
+move with the entries. Posterior samples can draw one J/R
 per path from it (``structure_posterior="laplace"``).
 """
 
@@ -13,6 +14,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+from linear_operator.utils.cholesky import psd_safe_cholesky
 from torch import Tensor
 
 from ..models import ExactPHSModel, VariationalPHSModel
@@ -22,7 +24,8 @@ from .bounds import at_bound_mask
 from .exact import exact_mll_loss
 from .prefit import structure_parameters
 
-__all__ = ["StructurePosterior", "entry_standard_errors", "laplace_structure", "marginal_hessian"]
+__all__ = ["StructurePosterior", "entry_standard_errors", "laplace_structure", "marginal_hessian",
+           "marginal_hessian_closed_form"]
 
 
 @dataclass
@@ -103,7 +106,7 @@ def laplace_structure(model: ExactPHSModel | VariationalPHSModel,
     r"""Laplace approximation of the learnable J/R entries at the fitted marginal-likelihood optimum.
 
     The Hessian of :math:`-\log p(y \mid X, \theta)` (total, not per observation) with respect to the
-    raw J/R parameters is taken by autograd (double backward through the Cholesky factorisation). For a
+    raw J/R parameters is :func:`marginal_hessian`'s. For a
     variational model ``objective`` gives the total negative evidence bound it was fitted by (e.g. the collapsed
     bound times the number of outputs); the exact model's is its marginal likelihood.
 
@@ -129,12 +132,20 @@ def laplace_structure(model: ExactPHSModel | VariationalPHSModel,
 
 def marginal_hessian(model: ExactPHSModel | VariationalPHSModel, params: list[torch.nn.Parameter],
                      objective: Callable[[], Tensor] | None = None) -> Tensor:
-    """The Hessian ``(k, k)`` of the total negative log marginal likelihood of ``model`` (or of ``objective()``)
-    in ``params`` (autograd: double backward through gpytorch's exact MLL, or the objective), symmetrised."""
+    r"""The Hessian ``(k, k)`` of the total negative log marginal likelihood of ``model`` (or of ``objective()``)
+    in ``params``, symmetrised.
+
+    For an exact model whose targets do not depend on ``params`` (no learnable G with inputs, no prior mean of H)
+    and without priors, in closed form from one factorisation of :math:`K = K_y(	heta)` ``(P, P)``
+    (:func:`marginal_hessian_closed_form`); otherwise (an ``objective``, priors, targets that move with the
+    entries) by autograd, a double backward through gpytorch's exact MLL or the objective."""
     was_training = model.training
     model.train()
     try:
         with torch.enable_grad():
+            if objective is None and isinstance(model, ExactPHSModel) and not any(True for _ in model.named_priors()) \
+                    and not model.train_targets.requires_grad:
+                return marginal_hessian_closed_form(model.training_covariance, model.train_targets.detach(), params)
             loss = objective() if objective is not None else exact_mll_loss(model, fused=False) * model.train_targets.numel()
             grads = torch.autograd.grad(loss, params, create_graph=True)
             g = torch.cat([gr.reshape(-1) for gr in grads])
@@ -143,6 +154,44 @@ def marginal_hessian(model: ExactPHSModel | VariationalPHSModel, params: list[to
     finally:
         model.train(was_training)
     hess = torch.stack(rows).detach()
+    return 0.5 * (hess + hess.T)
+
+
+def marginal_hessian_closed_form(covariance: Callable[[], Tensor], y: Tensor, params: list[torch.nn.Parameter]) -> Tensor:
+    r"""The Hessian ``(k, k)`` of :math:`L(\theta) = \tfrac12 y^\top K^{-1} y + \tfrac12 \log|K|` in ``params``
+    (:math:`\theta`, k elements in all), ``covariance()`` the SPD :math:`K(\theta)` ``(P, P)``, differentiable twice
+    in them, ``y (P,)`` fixed. With :math:`\alpha = K^{-1} y`, :math:`W = K^{-1} - \alpha\alpha^\top` and
+    :math:`K_i = \partial K / \partial\theta_i` (Rasmussen & Williams 2006, Gaussian Processes for Machine
+    Learning, eq. 5.9, differentiated once more):
+
+    .. math::
+        \frac{\partial^2 L}{\partial\theta_i \partial\theta_j} = \tfrac12 \operatorname{tr}(W K_{ij})
+        - \tfrac12 \operatorname{tr}(K^{-1} K_i K^{-1} K_j) + (K_i\alpha)^\top K^{-1} (K_j \alpha).
+
+    The first term is the Hessian of :math:`\tfrac12 \langle W, K(\theta)\rangle` with :math:`W` held fixed (a
+    double backward through the kernel alone); each :math:`K_i = \partial_U \partial_{\theta_i} \langle U,
+    K(\theta)\rangle` is a backward of the backward (the inner gradient is linear in :math:`U`); the other terms take
+    one Cholesky factorisation, its inverse and k matrix products :math:`K^{-1} K_i` (no factorisation is
+    differentiated)."""
+    with torch.enable_grad():
+        K = covariance()
+        L = psd_safe_cholesky(K.detach())
+        alpha = torch.cholesky_solve(y.reshape(-1, 1).to(K), L)
+        K_inv = torch.cholesky_inverse(L)
+        W = K_inv - alpha @ alpha.T
+        first = torch.autograd.grad(0.5 * (W * K).sum(), params, create_graph=True)
+        first = torch.cat([g.reshape(-1) for g in first])
+        k = first.numel()
+        U = torch.zeros_like(K, requires_grad=True)
+        probe = torch.autograd.grad((U * K).sum(), params, create_graph=True)  # (linear in U: its U-gradient is K_i)
+        probe = torch.cat([g.reshape(-1) for g in probe])
+        curvature = torch.stack([torch.cat([h.reshape(-1) for h in torch.autograd.grad(first[i], params, retain_graph=True)])
+                                 for i in range(k)])
+        K_i = [torch.autograd.grad(probe[i], U, retain_graph=True)[0] for i in range(k)]
+    M = [K_inv @ D for D in K_i]  # K^-1 K_i
+    v = torch.cat([D @ alpha for D in K_i], 1)  # (P, k): K_i alpha
+    traces = torch.stack([torch.stack([(M[i] * M[j].T).sum() for j in range(k)]) for i in range(k)])
+    hess = curvature.detach() - 0.5 * traces + v.T @ (K_inv @ v)
     return 0.5 * (hess + hess.T)
 
 
