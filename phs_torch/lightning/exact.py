@@ -68,9 +68,10 @@ class ExactPHSLightningModule(PHSLightningModule):
         recipe: ``"robust"`` (default, the one recipe: see the module doc) or ``"paper"``.
         lr, max_iter, tolerance, history_size: L-BFGS settings (those of :func:`fit_exact`); ``max_iter`` and
             ``tolerance`` also for the robust recipe's first fit.
-        tolerance_nats: the robust recipe's training steps stop once an L-BFGS iteration changes the total log
-            marginal likelihood by less than this (:func:`~phs_torch.training.final_tolerance`); their first step
-            starts from the first fit's curvature pairs (as :func:`~phs_torch.training.identify` does).
+        tolerance_nats: the robust recipe's training steps as :func:`~phs_torch.training.identify`'s fit on all rows:
+            None (default): from the first fit's values, to ``tolerance``; a number: also from the first fit's
+            L-BFGS curvature pairs, stopping once an iteration changes the total log marginal likelihood by less
+            than this many nats (:func:`~phs_torch.training.final_tolerance`).
         start: ``"prefit"`` (default: the polynomial-H pre-fit of the training data) or ``"given"`` (the
             structure spec's values; the robust recipe still runs the pre-fit for its warnings and Jacobian).
         noise: the robust recipe's noise model, ``"errors_in_variables"`` (default), ``"derivatives"`` or
@@ -97,7 +98,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         lr: float = 1.0,
         max_iter: int = 200,
         tolerance: float = 1e-9,
-        tolerance_nats: float = 1e-3,
+        tolerance_nats: float | None = None,
         history_size: int = 50,
         start: Literal["given", "prefit"] = "prefit",
         noise: Literal["errors_in_variables", "derivatives", "diagonal"] = "errors_in_variables",
@@ -114,8 +115,8 @@ class ExactPHSLightningModule(PHSLightningModule):
             raise ConfigError(f"model.max_iter: must be a positive int; got {max_iter}")
         if lr <= 0:
             raise ConfigError(f"model.lr: must be positive; got {lr}")
-        if not tolerance_nats >= 0:
-            raise ConfigError(f"model.tolerance_nats: must be >= 0; got {tolerance_nats}")
+        if tolerance_nats is not None and not tolerance_nats >= 0:
+            raise ConfigError(f"model.tolerance_nats: must be null or >= 0; got {tolerance_nats}")
         self.refine_settings = refine_settings(refine, recipe)
         self.save_hyperparameters()
         self.automatic_optimization = False  # one L-BFGS step per epoch, driven by training_step
@@ -157,7 +158,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         model.load_state_dict(state, strict=False)
         self.evaluations += evaluations
         self.first_fit_evaluations = evaluations
-        self._first_fit_memory = memory
+        self._first_fit_memory = None if hp.get("tolerance_nats") is None else memory
 
     def checkpoint_payload(self) -> dict[str, Any]:
         return self._require_model().training_payload()
@@ -194,7 +195,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         model = self._require_model()
         params = [p for p in model.parameters() if p.requires_grad]
         tolerance = hp.tolerance if self.recipe != "robust" else \
-            final_tolerance(hp.tolerance, hp.get("tolerance_nats", 0.0), model.train_targets.numel())
+            final_tolerance(hp.tolerance, hp.get("tolerance_nats"), model.train_targets.numel())
         return lbfgs(params, max_iter=hp.max_iter, tolerance=tolerance, lr=hp.lr, history_size=hp.history_size)
 
     def _progress_enabled(self) -> bool:

@@ -61,7 +61,7 @@ __all__ = ["Identification", "identify"]  # (Identification lives in .identifica
 
 
 def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: int = 4, coarse_points: int = 150,
-             max_iter: int = 200, tolerance: float = 1e-9, tolerance_nats: float = 1e-3, warn_rel_std: float = 0.25, disagreement: float = 3.0,
+             max_iter: int = 200, tolerance: float = 1e-9, tolerance_nats: float | None = None, warn_rel_std: float = 0.25, disagreement: float = 3.0,
              time_kernel: TimeKernel = "matern52", noise: NoiseModel = "errors_in_variables", start: Literal["prefit", "given"] = "prefit",
              iterate: bool = True, basis_degree: int | None = None, basis_variance: float = 1e4,
              learn_basis_variance: bool = False, noise_scale: Literal["fixed", "learned"] = "fixed",
@@ -78,9 +78,13 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
         degree: polynomial degree of the pre-fit's H.
         coarse_points: rows of the first fit (whose vector field's Jacobian enters the noise).
         max_iter, tolerance: L-BFGS budget and stopping tolerance (of the loss per observation) of each fit.
-        tolerance_nats: the exact fit on all rows stops once an L-BFGS iteration changes the total log marginal
-            likelihood by less than this (:func:`~phs_torch.training.recipe.final_tolerance`); it starts from the
-            first fit's values and L-BFGS curvature pairs.
+        tolerance_nats: None (default): the exact fit on all rows starts from the first fit's values alone and runs
+            to ``tolerance``. A number: it also starts from the first fit's L-BFGS curvature pairs and stops once an
+            iteration changes the total log marginal likelihood by less than this many nats
+            (:func:`~phs_torch.training.recipe.final_tolerance`): fewer evaluations and a higher likelihood on the
+            magnet, but along a ridge of the likelihood (signal variance and lengthscales growing together) it climbs
+            further, and on the generalisation suite the pendulum's extrapolation outside its training states got
+            worse with it (docs/benchmarks.md), so it is not the default.
         warn_rel_std: warn about entries whose pre-fit relative standard error exceeds this.
         disagreement: warn when the GP fit and the pre-fit of an entry differ by more than this factor.
         dx, dx_var: measured derivatives (like ``x``; ``G(x) u`` not subtracted) and their variances (None: exact,
@@ -137,7 +141,8 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             stage[0] = now
 
     coarse_points = check_int(coarse_points, "coarse_points", minimum=10)
-    tolerance_nats = check_positive(tolerance_nats, "tolerance_nats", allow_zero=True)
+    if tolerance_nats is not None:
+        tolerance_nats = check_positive(tolerance_nats, "tolerance_nats", allow_zero=True)
     if time_kernel not in TIME_KERNELS:
         raise ValueError(f"`time_kernel` must be 'matern52', 'matern72' or 'se'; got {time_kernel!r}")
     if noise not in NOISE_MODELS:
@@ -209,7 +214,8 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
             fitted = recipe_model(problem, structure, jacobian, **options)
             objective = attach_basis_prior(fitted, prior)
             fitted.load_state_dict(state, strict=False)
-            fit = fit_exact(fitted, max_iter=max_iter, start="given", objective=objective, memory=memory,
+            fit = fit_exact(fitted, max_iter=max_iter, start="given", objective=objective,
+                            memory=None if tolerance_nats is None else memory,
                             tolerance=final_tolerance(tolerance, tolerance_nats, fitted.train_targets.numel()))
         if prior is not None:
             condition_on_basis(fitted, prior)

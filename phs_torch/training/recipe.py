@@ -266,13 +266,16 @@ def coarse_fit(problem: RecipeProblem, structure: PHSStructure, jacobian: Tensor
     return CoarseFit(state, jacobian, fit.evaluations, fit.memory)
 
 
-def final_tolerance(tolerance: float, tolerance_nats: float, outputs: int) -> float:
+def final_tolerance(tolerance: float, tolerance_nats: float | None, outputs: int) -> float:
     r"""The L-BFGS tolerance per observation of the fit on all rows: ``tolerance`` or, when larger,
-    ``tolerance_nats / outputs``, so that the fit stops once an iteration changes the total log marginal likelihood
-    (or the quadratic model predicts it to change) by less than ``tolerance_nats``. A change of :math:`\delta` nats
-    near the optimum is a step of about :math:`\sqrt{2\delta}` standard errors of the parameters (the log
-    likelihood falls by 1/2 at one standard error of the asymptotic normal approximation), so 1e-3 nats stops well
-    inside the statistical precision of every entry whatever the number of observations."""
+    ``tolerance_nats / outputs`` (None: ``tolerance``), so that the fit stops once an iteration changes the total
+    log marginal likelihood (or the quadratic model predicts it to change) by less than ``tolerance_nats``. A change
+    of :math:`\delta` nats near the optimum is a step of about :math:`\sqrt{2\delta}` standard errors of the
+    parameters (the log likelihood falls by 1/2 at one standard error of the asymptotic normal approximation), so
+    1e-3 nats stops well inside the statistical precision of every identified entry whatever the number of
+    observations."""
+    if tolerance_nats is None:
+        return tolerance
     return max(tolerance, tolerance_nats / outputs)
 
 
