@@ -356,3 +356,20 @@ def test_the_one_recipe_variational_refuses_what_it_does_not_do():
         VariationalPHSLightningModule(MAGNET, fit_mode="elbo")
     with pytest.raises(ConfigError, match="regression_noise"):
         VariationalPHSLightningModule(MAGNET, fit_mode="collapsed", regression_noise={"ar_rows": [1]})
+
+
+def test_the_warm_started_fit_in_lightning_is_identifys(tmp_path, datamodule):
+    """With ``tolerance_nats`` the training step starts from the first fit's curvature pairs and stops at that many
+    nats, as identify's fit on all rows does: the same parameters to 1e-8 relative and the same evaluations."""
+    module = ExactPHSLightningModule(MAGNET, tolerance_nats=1e-3)
+    tr = datamodule.trajectories
+    structure = build_structure(MAGNET)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        trainer(tmp_path).fit(module, datamodule=datamodule)
+        ident = identify(torch.as_tensor(tr.t[0]), torch.as_tensor(tr.x[0]), structure, torch.as_tensor(tr.u[0]),
+                         tolerance_nats=1e-3)
+    ours = dict(module.model.named_parameters())
+    for name, p in ident.model.named_parameters():
+        torch.testing.assert_close(ours[name], p, rtol=1e-8, atol=1e-12, msg=name)
+    assert module.evaluations == ident.info["evaluations"] and module.fit_record()["iterations"] > 0
