@@ -21,7 +21,7 @@ factorisations inside it, and ``identify`` against the plain exact GP-PHS of
 with the load average: on a shared, loaded machine the wall seconds carry the other jobs, the CPU seconds (with
 one thread) the work; compare ratios within one run.
 
-    python experiments/bench_profile.py --threads 1 2 --repeats 3 --seeds 0 1 2 3 4
+    python experiments/bench_profile.py --threads 1 2 --repeats 3 --seeds 0 1 2 3 4 [--tolerance-nats 1e-3]
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ import torch
 
 from phs_torch.bands import sample_identified
 from phs_torch.training import exact_mll_loss
+from phs_torch.training.laplace import marginal_hessian
 from phs_torch.systems import magnet_training_data
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -178,6 +179,26 @@ def one_evaluation(ident, repeats: int = 10) -> None:
     model.eval()
 
 
+def laplace_against_autograd(ident, repeats: int = 3) -> None:
+    """The Laplace step's Hessian of the final model in its J/R entries: the closed form of the library against
+    autograd's double backward through gpytorch's marginal likelihood, CPU seconds (best of ``repeats``)."""
+    model = ident.model
+    params = [p for _, p in model.structure.named_parameters() if p.requires_grad and p.numel()]
+    P = model.train_targets.numel()
+    best = {}
+    for name, fn in (("autograd", lambda: marginal_hessian(model, params, objective=lambda: exact_mll_loss(model, fused=False) * P)),
+                     ("closed form", lambda: marginal_hessian(model, params))):
+        times = []
+        for _ in range(repeats):
+            cpu = time.process_time()
+            H = fn()
+            times.append(time.process_time() - cpu)
+        best[name] = (min(times), H)
+    (a, Ha), (c, Hc) = best["autograd"], best["closed form"]
+    print(f"  Laplace Hessian at P = {P}: closed form {c:.3f} s CPU, autograd {a:.3f} s CPU ({a / c:.1f}x), relative "
+          f"difference {float((Hc - Ha).abs().max() / Ha.abs().max()):.1e}")
+
+
 def best_stages(runs: list[Stages]) -> Stages:
     """Each stage's lowest wall and CPU seconds over ``runs`` (its evaluations and flops are the same in each)."""
     best = Stages()
@@ -254,7 +275,12 @@ def main() -> None:
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--tolerance-nats", type=float, default=None,
+                        help="identify's tolerance_nats (None: its default, the fit on all rows from the first fit's values)")
     args = parser.parse_args()
+    if args.tolerance_nats is not None:
+        default = identify_module.identify
+        identify_module.identify = lambda *a, **k: default(*a, **{"tolerance_nats": args.tolerance_nats, **k})
     warnings.simplefilter("ignore")
     for threads in args.threads:
         torch.set_num_threads(threads)
@@ -264,6 +290,7 @@ def main() -> None:
         runs = [profile_identify() for _ in range(args.repeats)]
         print_profile(best_stages([stages for stages, _, _ in runs]), gemm_rate(), runs[0][1])
         one_evaluation(runs[0][2])
+        laplace_against_autograd(runs[0][2])
         against_plain(args.repeats)
         seed_spread(args.seeds)
 
