@@ -184,6 +184,33 @@ def test_a_warning_of_the_first_fit_is_kept_with_the_fit(datamodule, tmp_path, m
     assert any("evaluation 7" in w for w in load_identification(tmp_path / "warned.ckpt").warnings)
 
 
+def test_a_non_finite_step_keeps_the_best_point_as_fit_exact(datamodule, tmp_path, monkeypatch):
+    """A line-search trial that leaves the finite region: the training step keeps the best point evaluated (its loss
+    the lowest recorded) and warns, in the fit's warnings, as fit_exact does (not a failed fit)."""
+    module = ExactPHSLightningModule(MAGNET)
+    losses = []
+    original = ExactPHSLightningModule._objective
+
+    def objective(self, model):
+        loss = original(self, model)
+        if model.training and torch.is_grad_enabled():
+            losses.append(float(loss.detach()))
+            if len(losses) == 6:  # the 6th evaluation of the training step
+                return loss * float("nan")
+        return loss
+
+    t = trainer(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        module.attach(datamodule.training_data(error_model=True))
+        module._pending_initial_fit = None
+        monkeypatch.setattr(ExactPHSLightningModule, "_objective", objective)
+        t.fit(module, datamodule=datamodule)
+    assert any("a step at evaluation 6 made the marginal likelihood non-finite" in w for w in module.fit_warnings)
+    assert module.converged is False
+    assert module.final_loss == pytest.approx(min(losses[:5]), rel=1e-12)
+
+
 def test_the_levers_of_identify_are_checked_by_name():
     with pytest.raises(ConfigError, match="model.basis_degree: must be null or an int >= 1; got 0"):
         ExactPHSLightningModule(MAGNET, basis_degree=0)

@@ -55,6 +55,7 @@ from ..training import (
     recipe_model,
     warm_start_lbfgs,
 )
+from ..training.results import restore_best_point
 from .base import PHSLightningModule
 from .one_recipe import check_exact_levers, check_recipe_settings, recipe_problem
 from .refinement import refine_settings
@@ -261,9 +262,16 @@ class ExactPHSLightningModule(PHSLightningModule):
         bar = EvaluationBar(self.hparams.max_iter, f"L-BFGS step {self.current_epoch + 1}", enabled=self._progress_enabled(),
                             iterations=lambda: int(state.get("n_iter", 0)) - before)
 
+        params = [p for group in lbfgs_state.param_groups for p in group["params"]]
+        losses: list[float] = []
+        best: list[Tensor] = []  # the parameters of the lowest loss of this step (as fit_exact keeps them)
+
         def record(loss: Tensor) -> None:
             self.evaluations += 1
             bar.update(float(loss.detach()))
+            losses.append(float(loss.detach()))
+            if losses[-1] <= min(losses):
+                best[:] = [p.detach().clone() for p in params]
 
         closure = marginal_closure(model, optimizer.zero_grad, self.manual_backward, self._objective, record)
         warm = getattr(self, "_iteration_offset", 0) and before == 1
@@ -274,6 +282,16 @@ class ExactPHSLightningModule(PHSLightningModule):
                 before = 0
                 self._iteration_offset = 0
                 loss = optimizer.step(closure=closure)
+        except FloatingPointError as err:
+            if not losses:  # the start itself is not finite: nothing to keep
+                raise
+            with self.recording_warnings():  # a line-search trial left the finite region: fit_exact's rule
+                restore_best_point(params, best, losses, f"L-BFGS step {self.current_epoch + 1}: a step at evaluation "
+                                   f"{len(losses) + 1} made the marginal likelihood non-finite ({err})")
+            self.iterations = int(state.get("n_iter", 0)) - getattr(self, "_iteration_offset", 0)
+            self.converged = False
+            state.clear()  # (its curvature pairs end at the failed point: a further step starts afresh)
+            return torch.tensor(min(losses), dtype=torch.float64)
         finally:
             bar.close()
         self.iterations = int(state.get("n_iter", 0)) - getattr(self, "_iteration_offset", 0)
