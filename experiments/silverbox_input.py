@@ -20,8 +20,8 @@ c. (``--gauss_newton``) candidate (a)'s gains, d and the scale of the GP part fi
 Settings are chosen on realisation 9 (outside the first 10,000 training rows: held out), the score is validation
 realisation 10; both simulated from rest at their start and scored after their first 400 samples.
 
-Run:  python experiments/silverbox_input.py     (all tables; ~25 min of CPU, 1 thread)
-      python experiments/silverbox_input.py --fir 0,1 2,8 --poles "" 0.05     (a subset)
+Run:  python experiments/silverbox_input.py --fir 0,1 2,8 2,16 0,32 --poles 0.05 0.2     (the table of docs/silverbox.md)
+      python experiments/silverbox_input.py --fir --poles --gauss_newton 2,16     (c only: a slow loop of free runs)
 """
 
 from __future__ import annotations
@@ -186,7 +186,7 @@ def main() -> None:
     parser.add_argument("--fir", nargs="*", default=["0,1", "2,8", "0,32"], help="'leads,lags' of the FIR input filter")
     parser.add_argument("--poles", nargs="*", default=["0.05", "0.2"],
                         help="'a1,a2' poles (1/sample) of extra states fed by the velocity")
-    parser.add_argument("--gauss_newton", nargs="*", default=["0,1", "2,8", "2,32"],
+    parser.add_argument("--gauss_newton", nargs="*", default=[],
                         help="'leads,lags' of the FIR input filters also fitted by the simulation error")
     args = parser.parse_args()
     torch.set_num_threads(1)
