@@ -42,6 +42,30 @@ def test_simulate_mean_is_the_module_rollout_with_the_recorded_input(fitted_run,
     assert float((free - expected).abs().max()) > 1e-3
 
 
+def test_a_fixed_step_solver_takes_steps_per_sample(fitted_run, tmp_path, capsys):
+    """--steps_per_sample K: RK4 at K steps between two samples. Against an accurate adaptive solve its error falls
+    like K^-4 (RK4's order) from that of one step a sample; an adaptive solver refuses the option by name."""
+    ckpt = run_checkpoint(fitted_run)
+    t = np.linspace(0.0, 8.0, 9)  # a coarse grid: one second a sample
+    np.savez(tmp_path / "in.npz", t=t, u=0.3 * np.sin(1.5 * t), x0=np.array([1.0, -0.5]))
+    errors = {}
+    module = load_phs_checkpoint(ckpt)
+    recorded = RecordedInput(torch.as_tensor(t), torch.as_tensor(0.3 * np.sin(1.5 * t)))
+    accurate = module.rollout(torch.tensor([1.0, -0.5], dtype=torch.float64), torch.as_tensor(t), recorded,
+                              rtol=1e-11, atol=1e-13).numpy()
+    for k in (1, 4):
+        run_cli(["simulate", "--ckpt_path", str(ckpt), "--input", str(tmp_path / "in.npz"), "--method", "rk4",
+                 "--steps_per_sample", str(k), "--out", str(tmp_path / f"rk4_{k}.npz"), "--progress", "false",
+                 "--plot", "false"])
+        errors[k] = float(np.abs(np.load(tmp_path / f"rk4_{k}.npz")["mean"] - accurate).max())
+    assert errors[4] < errors[1] / 30, errors
+    with pytest.raises(SystemExit) as info:
+        run_cli(["simulate", "--ckpt_path", str(ckpt), "--input", str(tmp_path / "in.npz"), "--steps_per_sample", "4",
+                 "--out", str(tmp_path / "x.npz")])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and "steps_per_sample: applies to the fixed-step solvers" in err and "dopri5" in err
+
+
 def test_simulate_samples_default_x0_and_option_x0(fitted_run, tmp_path):
     ckpt = run_checkpoint(fitted_run)
     np.savez(tmp_path / "in.npz", t=T, u=U[:, None])  # (T, m) and no x0: the state at rest

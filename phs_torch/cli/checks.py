@@ -9,6 +9,7 @@ from typing import Any
 
 import torch
 from torchdiffeq._impl.odeint import SOLVERS  # torchdiffeq exposes its method table only here
+from torchdiffeq._impl.solvers import FixedGridODESolver  # (and its fixed-step base class only here)
 
 from ..errors import ConfigError
 
@@ -28,11 +29,21 @@ __all__ = [
 MEMORY_FRACTION = 0.5
 
 
-def check_solver(method: str, rtol: float | None, atol: float | None) -> dict[str, Any]:
-    """torchdiffeq keyword arguments from ``--method``, ``--rtol``, ``--atol`` (None: the library's defaults)."""
+def check_solver(method: str, rtol: float | None, atol: float | None, steps_per_sample: int = 1) -> dict[str, Any]:
+    """torchdiffeq keyword arguments from ``--method``, ``--rtol``, ``--atol`` (None: the library's defaults), with
+    ``steps_per_sample`` > 1 of a fixed-step solver as the key ``steps_per_sample`` (the command's integration turns it
+    into the step size of its time grid)."""
     if method not in SOLVERS:
         raise ConfigError(f"method: unknown ODE solver {method!r}; choose one of {sorted(SOLVERS)}")
     out: dict[str, Any] = {"method": method}
+    if isinstance(steps_per_sample, bool) or not isinstance(steps_per_sample, int) or steps_per_sample < 1:
+        raise ConfigError(f"steps_per_sample: must be a positive int; got {steps_per_sample!r}")
+    if steps_per_sample > 1:
+        if not issubclass(SOLVERS[method], FixedGridODESolver):
+            fixed = sorted(k for k, v in SOLVERS.items() if issubclass(v, FixedGridODESolver))
+            raise ConfigError(f"steps_per_sample: applies to the fixed-step solvers ({', '.join(fixed)}); {method} "
+                              "chooses its own steps (set --rtol / --atol)")
+        out["steps_per_sample"] = steps_per_sample
     for name, value in (("rtol", rtol), ("atol", atol)):
         if value is None:
             continue

@@ -224,13 +224,18 @@ def integrate(
     A model with a learned equation error (``model.regression_noise``, the process noise of the collapsed bound)
     draws it with every H sample when ``process_noise`` (:func:`equation_error_draws`, the forcing of
     :func:`~phs_torch.bands.sample_rollout`): what the model misses per step is then in the band as well as its
-    uncertainty about H (docs/silverbox.md)."""
+    uncertainty about H (docs/silverbox.md). ``solver``: :func:`~phs_torch.cli.checks.check_solver`'s (its
+    ``steps_per_sample`` becomes the fixed step, the shortest interval of ``t`` over it)."""
     model = module.model
     if model is None:
         raise ConfigError("ckpt_path: the checkpoint holds no trained model")
     model.eval()
     ref = next(model.parameters())
     x0, t = x0.to(ref), t.to(ref)
+    solver = dict(solver)
+    steps = solver.pop("steps_per_sample", 1)
+    if steps > 1:  # a fixed-step solver: that many steps in the shortest interval of the output grid
+        solver["options"] = {**solver.get("options", {}), "step_size": float(torch.diff(t).min()) / steps}
     t0, t1 = float(t[0]), float(t[-1])
     tf = getattr(model, "transform", None)  # a model in standardised units integrates in its own time
     scale = 1.0 if tf is None else float(tf.T)

@@ -31,6 +31,9 @@ SHARED_OPTIONS: list[tuple[str, Any, Any, str]] = [
      "relative tolerance of the adaptive solver, > 0 (default: 1e-7 for the mean model, 1e-6 for the samples)"),
     ("atol", float | None, None,
      "absolute tolerance of the adaptive solver, > 0 (default: 1e-9 for the mean model, 1e-8 for the samples)"),
+    ("steps_per_sample", int, 1,
+     "a fixed-step solver's (rk4, euler, midpoint, ...) steps between two output times (1: one step a sample); a "
+     "lightly damped model needs several where a sample is a large part of its period (the Silverbox: 4)"),
     ("device", str, "cpu", "where to integrate: cpu, cuda, cuda:1"),
     ("out", str, None, "the output .npz file"),
     ("png", str | None, None, "the PNG (default: the output's name with .png)"),

@@ -58,10 +58,10 @@ _OWN: list[tuple[str, Any, Any, str]] = [
 
 def _prepare(ckpt_path: str, x0: Any, t_end: float, dt: float, t_start: float, u: list[float] | None,
              num_samples: int, level: float, num_features: int | None, structure_posterior: str, method: str,
-             rtol: float | None, atol: float | None, device: str) -> dict[str, Any]:
+             rtol: float | None, atol: float | None, device: str, steps_per_sample: int = 1) -> dict[str, Any]:
     """Every check that needs no model: the options, the checkpoint's facts, the grid's memory."""
     check_sampling(num_samples, level, num_features, structure_posterior)
-    solver = check_solver(method, rtol, atol)
+    solver = check_solver(method, rtol, atol, steps_per_sample)
     dev = check_device(device)
     points = check_grid(t_end, dt, t_start)
     info = inspect_checkpoint(ckpt_path)
@@ -94,6 +94,7 @@ def rollout_checkpoint(
     method: str = "dopri5",
     rtol: float | None = None,
     atol: float | None = None,
+    steps_per_sample: int = 1,
     device: str = "cpu",
     progress: bool = False,
     process_noise: bool = True,
@@ -101,7 +102,7 @@ def rollout_checkpoint(
     """Roll out a trained checkpoint from ``x0``; the arrays of the module docstring (plus, for the
     plot, ``truth (T, [B,] n)`` when the checkpoint's data came from a known system)."""
     checked = _prepare(ckpt_path, x0, t_end, dt, t_start, u, num_samples, level, num_features, structure_posterior,
-                       method, rtol, atol, device)
+                       method, rtol, atol, device, steps_per_sample)
     t = time_grid(t_end, dt, t_start)
     u_t, info = checked["u"], checked["info"]
     module = load_phs_checkpoint(ckpt_path, map_location=checked["device"])

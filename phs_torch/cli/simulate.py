@@ -129,13 +129,14 @@ def simulate_checkpoint(
     method: str = "dopri5",
     rtol: float | None = None,
     atol: float | None = None,
+    steps_per_sample: int = 1,
     device: str = "cpu",
     progress: bool = False,
     process_noise: bool = True,
 ) -> dict[str, np.ndarray]:
     """The response of a checkpoint to the recorded input of ``input``: the arrays of the module docstring."""
     check_sampling(num_samples, level, num_features, structure_posterior)
-    solver = check_solver(method, rtol, atol)
+    solver = check_solver(method, rtol, atol, steps_per_sample)
     if interpolation is not None and interpolation not in INTERPOLATIONS:
         raise ConfigError(f"interpolation: must be one of {', '.join(INTERPOLATIONS)}; got {interpolation!r}")
     dev = check_device(device)
