@@ -229,11 +229,13 @@ def test_a_config_with_refine_stores_the_refined_posterior_in_its_checkpoint(tmp
     unrefined = {k: v.clone() for k, v in by_hand.state_dict().items()}
     result = refine_simulation(by_hand.model, plain_cli.datamodule.train_data, window_length=16, windows_per_batch=8,
                                steps=4, lr=0.01, regression_noise=by_hand.regression_noise)
-    assert result.rmse_before == pytest.approx(module.refinement["rmse_before"], rel=1e-10)
-    assert result.rmse_after == pytest.approx(module.refinement["rmse_after"], rel=1e-10)
+    # (two fits of the same config in one process: equal to 1e-9 relative after some test orders of a full run, not
+    # bit for bit; another refinement, or none, moves these by more than 1e-3)
+    assert result.rmse_before == pytest.approx(module.refinement["rmse_before"], rel=1e-7)
+    assert result.rmse_after == pytest.approx(module.refinement["rmse_after"], rel=1e-7)
     moved = 0
     for key, value in by_hand.state_dict().items():
-        torch.testing.assert_close(saved[key], value, rtol=1e-9, atol=1e-12, msg=key)
+        torch.testing.assert_close(saved[key], value, rtol=1e-6, atol=1e-10, msg=key)
         moved += not torch.equal(unrefined[key], value)
     assert moved >= 3  # q(v)'s mean, its factor and the learnable entries / noise moved
 
