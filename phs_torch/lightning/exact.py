@@ -55,7 +55,7 @@ from ..training import (
     recipe_model,
     warm_start_lbfgs,
 )
-from ..training.results import restore_best_point
+from ..training.results import BestPoint
 from .base import PHSLightningModule
 from .one_recipe import check_exact_levers, check_recipe_settings, recipe_problem
 from .refinement import refine_settings
@@ -142,6 +142,7 @@ class ExactPHSLightningModule(PHSLightningModule):
         self.first_fit_evaluations = 0
         self.basis_prior: BasisPrior | None = None  # with basis_degree: until the model is conditioned on it
         self._first_fit_memory: LBFGSMemory | None = None  # the first fit's curvature pairs, for the first step
+        self._iteration_offset = 0  # 1 once a warm start has counted as torch's first L-BFGS iteration
 
     @property
     def needs_error_model(self) -> bool:
@@ -262,19 +263,15 @@ class ExactPHSLightningModule(PHSLightningModule):
         bar = EvaluationBar(self.hparams.max_iter, f"L-BFGS step {self.current_epoch + 1}", enabled=self._progress_enabled(),
                             iterations=lambda: int(state.get("n_iter", 0)) - before)
 
-        params = [p for group in lbfgs_state.param_groups for p in group["params"]]
-        losses: list[float] = []
-        best: list[Tensor] = []  # the parameters of the lowest loss of this step (as fit_exact keeps them)
+        best = BestPoint([p for group in lbfgs_state.param_groups for p in group["params"]])  # (as fit_exact keeps it)
 
         def record(loss: Tensor) -> None:
             self.evaluations += 1
             bar.update(float(loss.detach()))
-            losses.append(float(loss.detach()))
-            if losses[-1] <= min(losses):
-                best[:] = [p.detach().clone() for p in params]
+            best.record(loss)
 
         closure = marginal_closure(model, optimizer.zero_grad, self.manual_backward, self._objective, record)
-        warm = getattr(self, "_iteration_offset", 0) and before == 1
+        warm = self._iteration_offset and before == 1
         try:
             loss = optimizer.step(closure=closure)
             if warm and bar.evaluations == 1:  # the pairs predicted no decrease at the start: from -g (as fit_exact)
@@ -283,18 +280,18 @@ class ExactPHSLightningModule(PHSLightningModule):
                 self._iteration_offset = 0
                 loss = optimizer.step(closure=closure)
         except FloatingPointError as err:
-            if not losses:  # the start itself is not finite: nothing to keep
+            if not best.losses:  # the start itself is not finite: nothing to keep
                 raise
             with self.recording_warnings():  # a line-search trial left the finite region: fit_exact's rule
-                restore_best_point(params, best, losses, f"L-BFGS step {self.current_epoch + 1}: a step at evaluation "
-                                   f"{len(losses) + 1} made the marginal likelihood non-finite ({err})")
-            self.iterations = int(state.get("n_iter", 0)) - getattr(self, "_iteration_offset", 0)
+                best.restore(f"L-BFGS step {self.current_epoch + 1}: a step at evaluation {len(best.losses) + 1} made "
+                             f"the marginal likelihood non-finite ({err})")
+            self.iterations = int(state.get("n_iter", 0)) - self._iteration_offset
             self.converged = False
             state.clear()  # (its curvature pairs end at the failed point: a further step starts afresh)
-            return torch.tensor(min(losses), dtype=torch.float64)
+            return torch.tensor(min(best.losses), dtype=torch.float64)
         finally:
             bar.close()
-        self.iterations = int(state.get("n_iter", 0)) - getattr(self, "_iteration_offset", 0)
+        self.iterations = int(state.get("n_iter", 0)) - self._iteration_offset
         self.converged = self.iterations - before < self.hparams.max_iter and bar.evaluations < max_eval
         return loss.detach()
 

@@ -39,7 +39,7 @@ from ..noise import BandedNoise, RegressionNoise
 from ..validation import check_int, check_positive
 from .optimizers import best_of_starts, lbfgs, split_variational_parameters
 from .datasets import dataset_tensors
-from .results import FitResult, restore_best_point, warn_if_unmoved, warn_unexcited_gains
+from .results import BestPoint, FitResult, warn_if_unmoved, warn_unexcited_gains
 from .whitened import banded_statistics, whitened_statistics
 
 __all__ = ["collapsed_bound", "collapsed_warm_start", "fit_collapsed", "set_optimal_variational_distribution",
@@ -207,8 +207,8 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset | PHSData, 
         params = [p for p in params if id(p) not in likelihood] + [p for p in regression_noise.parameters()
                                                                       if p.requires_grad]
     opt = lbfgs(params, max_iter=max_iter, tolerance=tolerance)
-    losses: list[float] = []
-    best: list[Tensor] = []  # the parameters of the lowest loss evaluated so far
+    best = BestPoint(params)
+    losses = best.losses
     model.train()
     start = time.perf_counter()
 
@@ -219,9 +219,7 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset | PHSData, 
         if not torch.isfinite(loss):
             raise FloatingPointError("the collapsed bound became non-finite; check the data scale")
         loss.backward()
-        losses.append(float(loss.detach()))
-        if losses[-1] <= min(losses):
-            best[:] = [p.detach().clone() for p in params]
+        best.record(loss)
         return loss
 
     try:
@@ -230,8 +228,7 @@ def fit_collapsed(model: VariationalPHSModel, dataset: TensorDataset | PHSData, 
         if not losses:  # the start itself fails: nothing to keep
             raise
         # a line-search trial left the region where K_uu (or the noise) is positive definite: keep the best point
-        restore_best_point(params, best, losses, f"fit_collapsed: a step at evaluation {len(losses) + 1} failed "
-                           f"({type(err).__name__}: {err})")
+        best.restore(f"fit_collapsed: a step at evaluation {len(losses) + 1} failed ({type(err).__name__}: {err})")
     warn_if_unmoved(losses, "fit_collapsed")
     with torch.no_grad():  # one pass over the data gives both q(v) and the final bound (it does not depend on q)
         y = model.regression_targets(x, dx, u)

@@ -29,7 +29,7 @@ from .bounds import warn_at_bounds
 from ..marginal import negative_log_marginal
 from .optimizers import LBFGSMemory, best_of_starts, lbfgs, lbfgs_memory, warm_start_lbfgs
 from .prefit import prefit_start
-from .results import FitResult, restore_best_point, warn_if_unmoved, warn_unexcited_gains
+from .results import BestPoint, FitResult, warn_if_unmoved, warn_unexcited_gains
 
 __all__ = ["exact_mll_loss", "fit_exact", "marginal_closure"]
 
@@ -149,14 +149,12 @@ def fit_exact(
     loss_of = exact_mll_loss if objective is None else objective
     model.train()
     params = [p for p in model.parameters() if p.requires_grad]
-    losses: list[float] = []
-    best: list[Tensor] = []  # the parameters of the lowest loss evaluated so far
+    best = BestPoint(params)
+    losses = best.losses
     start = time.perf_counter()
 
     def record(loss: Tensor) -> None:
-        losses.append(float(loss.detach()))
-        if losses[-1] <= min(losses):
-            best[:] = [p.detach().clone() for p in params]
+        best.record(loss)
         if progress is not None:
             progress(len(losses), losses[-1])
 
@@ -179,8 +177,7 @@ def fit_exact(
         if not losses:  # the start itself is not finite: nothing to keep
             raise
         # a step (e.g. a line-search trial) left the finite region: keep the best point evaluated so far
-        restore_best_point(params, best, losses, f"fit_exact: a step at evaluation {len(losses) + 1} made the marginal "
-                           f"likelihood non-finite ({err})")
+        best.restore(f"fit_exact: a step at evaluation {len(losses) + 1} made the marginal likelihood non-finite ({err})")
     warn_if_unmoved(losses, "fit_exact")
     if check_bounds:
         warn_at_bounds(model.structure)

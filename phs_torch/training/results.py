@@ -12,7 +12,7 @@ from torch import Tensor
 if TYPE_CHECKING:
     from .optimizers import LBFGSMemory
 
-__all__ = ["FitResult", "VariationalFitResult", "restore_best_point", "unexcited_gain_messages", "warn_if_unmoved",
+__all__ = ["BestPoint", "FitResult", "VariationalFitResult", "unexcited_gain_messages", "warn_if_unmoved",
            "warn_unexcited_gains"]
 
 
@@ -55,14 +55,33 @@ def warn_if_unmoved(losses: list[float], name: str) -> None:
         )
 
 
-def restore_best_point(params: list[torch.nn.Parameter], best: list[Tensor], losses: list[float], message: str) -> None:
-    """After a failed optimiser step: set ``params`` back to ``best`` (their values at the lowest of ``losses``)
-    and warn with ``message`` (what failed) plus where the fit stopped and the loss it kept."""
-    with torch.no_grad():
-        for p, value in zip(params, best):
-            p.copy_(value)
-    warnings.warn(f"{message}; stopped there and kept the best point evaluated so far (loss {min(losses):.6g})",
-                  RuntimeWarning, stacklevel=3)
+class BestPoint:
+    """The losses an optimiser has evaluated and its parameters at the lowest, to fall back to after a failed step
+    (a line-search trial that left the finite or positive-definite region).
+
+    Args:
+        params: the parameters the optimiser moves.
+    """
+
+    def __init__(self, params: list[torch.nn.Parameter]) -> None:
+        self.params = list(params)
+        self.losses: list[float] = []
+        self._best: list[Tensor] = []
+
+    def record(self, loss: Tensor) -> None:
+        """One evaluated loss; the parameters are kept when it is the lowest so far."""
+        self.losses.append(float(loss.detach()))
+        if self.losses[-1] <= min(self.losses):
+            self._best = [p.detach().clone() for p in self.params]
+
+    def restore(self, message: str) -> None:
+        """Set the parameters back to those of the lowest loss and warn with ``message`` (what failed) plus where the
+        fit stopped and the loss it kept."""
+        with torch.no_grad():
+            for p, value in zip(self.params, self._best):
+                p.copy_(value)
+        warnings.warn(f"{message}; stopped there and kept the best point evaluated so far (loss {min(self.losses):.6g})",
+                      RuntimeWarning, stacklevel=3)
 
 
 @dataclass
