@@ -37,14 +37,14 @@ import torch
 from torch import Tensor
 
 import silverbox as case
-from silverbox_refine import TRANSIENT, rms_mv
+from silverbox_refine import TRANSIENT, free_run_states, rms_mv
 from phs_torch import DiagonalDissipation, InputMatrix, PHSStructure, VariationalPHSModel, fit_collapsed
 from phs_torch.data import PHSData
 from phs_torch.dynamics import RecordedInput
 from phs_torch.models import KineticEnergy, linear_start
 from phs_torch.noise import RegressionNoise
 from phs_torch.systems.silverbox import SilverboxData, load_silverbox
-from phs_torch.training.refine import ShootingWindows, _PosteriorMeanDrift, simulate_windows
+from phs_torch.training.refine import _PosteriorMeanDrift
 
 
 def lagged_inputs(w: np.ndarray, lead: int, lags: int) -> np.ndarray:
@@ -103,14 +103,7 @@ class Scorer:
     def free_run(self, model: VariationalPHSModel, columns: np.ndarray, rows: slice, scale: float = 1.0) -> Tensor:
         """The posterior-mean model driven by the input ``columns (N_all, K)`` of the whole measurement (rows
         ``rows``), from its equilibrium at the first; ``scale`` multiplies the GP part of the field."""
-        tau, w = self._times(rows), torch.as_tensor(columns[rows])
-        model.eval()
-        x0 = case.equilibrium(model, w[0])
-        record = ShootingWindows(tau[:1] * 0, x0[None], torch.zeros(1, tau.shape[0], 1, dtype=tau.dtype), [0], tau,
-                                 RecordedInput(tau, w))
-        with torch.no_grad():
-            traj = simulate_windows(model, record, torch.zeros(1, dtype=torch.long), model._pseudo_weights() * scale,
-                                    substeps=case.SUBSTEPS)[:, 0]
+        traj = free_run_states(model, self._times(rows), torch.as_tensor(columns[rows]), scale)
         return self.units.positions(traj)[:, 0]
 
     def free_run_with_state(self, model: VariationalPHSModel, poles: list[float], rows: slice) -> Tensor:
@@ -197,10 +190,15 @@ def main() -> None:
 
     print("| input of the acceleration row (fitted by equation error) | learned entries | realisation 9 [mV] | "
           "validation 10 [mV] | fit [s] |\n|---|---|---|---|---|", flush=True)
-    for spec in args.fir:
+    def fir_fit(spec: str) -> tuple[int, int, np.ndarray, VariationalPHSModel, float]:
+        """The model fitted with the FIR input filter ``spec`` ("lead,lags"): lead, lags, its input columns, model, s."""
         lead, lags = (int(v) for v in spec.split(","))
         columns = lagged_inputs(scorer.w, lead, lags)
         model, _, seconds = fit_with_inputs(data, torch.as_tensor(columns[: args.rows]))
+        return lead, lags, columns, model, seconds
+
+    for spec in args.fir:
+        lead, lags, columns, model, seconds = fir_fit(spec)
         r9, r10 = (scorer.rmse(n, scorer.free_run(model, columns, scorer.records[n])) for n in ("r9", "r10"))
         name = "g u(t)" if (lead, lags) == (0, 1) else f"FIR of u, lags {-lead}..{lags - 1}"
         print(f"| {name} | {lead + lags} | {r9:.3f} | {r10:.3f} | {seconds:.0f} |", flush=True)
@@ -218,9 +216,7 @@ def main() -> None:
         print("\n| FIR input filter, then its gains, d and the GP scale by the simulation error (Gauss-Newton) | "
               "step | training rows [mV] | realisation 9 [mV] | validation 10 [mV] |\n|---|---|---|---|---|", flush=True)
     for spec in args.gauss_newton:
-        lead, lags = (int(v) for v in spec.split(","))
-        columns = lagged_inputs(scorer.w, lead, lags)
-        model, _, _ = fit_with_inputs(data, torch.as_tensor(columns[: args.rows]))
+        lead, lags, columns, model, _ = fir_fit(spec)
         before = tuple(scorer.rmse(n, scorer.free_run(model, columns, scorer.records[n])) for n in ("train", "r9", "r10"))
         for k, scores in enumerate([before] + gauss_newton(model, scorer, columns)):
             print(f"| lags {-lead}..{lags - 1} | {k} | " + " | ".join(f"{s:.3f}" for s in scores) + " |", flush=True)

@@ -65,18 +65,22 @@ def fit(data: PHSData, ar: bool) -> tuple[VariationalPHSModel, RegressionNoise, 
 
 
 def free_run(model: VariationalPHSModel, units, t: Tensor, u: Tensor, weight_scale: float = 1.0) -> Tensor:
-    """The posterior-mean model's output ``(T,)`` (V) simulated from rest with the recorded input ``u (T,)``: one
-    window of the whole record (the refinement's fast posterior-mean field, RK4 with ``SUBSTEPS`` steps a sample);
-    ``weight_scale`` scales the GP part of the field (H - p^2/2)."""
-    tau, w = units.time(t - t[0]), units.inputs(u[:, None])
+    """The posterior-mean model's output ``(T,)`` (V) simulated from rest with the recorded input ``u (T,)``
+    (:func:`free_run_states`)."""
+    return units.positions(free_run_states(model, units.time(t - t[0]), units.inputs(u[:, None]), weight_scale))[:, 0]
+
+
+def free_run_states(model: VariationalPHSModel, tau: Tensor, w: Tensor, weight_scale: float = 1.0) -> Tensor:
+    """The posterior-mean model's states ``(T, 2)`` in its units at the times ``tau (T,)`` from its equilibrium under
+    the input ``w (T, m)`` at the first: one window of the whole record (the refinement's fast posterior-mean field,
+    RK4 with ``SUBSTEPS`` steps a sample); ``weight_scale`` scales the GP part of the field (H - p^2/2)."""
     model.eval()
     x0 = case.equilibrium(model, w[0])
     record = ShootingWindows(tau[:1] * 0, x0[None], torch.zeros(1, tau.shape[0], 1, dtype=tau.dtype), [0], tau,
                              RecordedInput(tau, w))
     with torch.no_grad():
-        traj = simulate_windows(model, record, torch.zeros(1, dtype=torch.long), model._pseudo_weights() * weight_scale,
+        return simulate_windows(model, record, torch.zeros(1, dtype=torch.long), model._pseudo_weights() * weight_scale,
                                 substeps=case.SUBSTEPS)[:, 0]
-    return units.positions(traj)[:, 0]
 
 
 def rms_mv(r: np.ndarray | Tensor) -> float:
