@@ -136,7 +136,7 @@ def marginal_hessian(model: ExactPHSModel | VariationalPHSModel, params: list[to
     in ``params``, symmetrised.
 
     For an exact model whose targets do not depend on ``params`` (no learnable G with inputs, no prior mean of H)
-    and without priors, in closed form from one factorisation of :math:`K = K_y(	heta)` ``(P, P)``
+    and without priors, in closed form from one factorisation of :math:`K = K_y(\theta)` ``(P, P)``
     (:func:`marginal_hessian_closed_form`); otherwise (an ``objective``, priors, targets that move with the
     entries) by autograd, a double backward through gpytorch's exact MLL or the objective."""
     was_training = model.training

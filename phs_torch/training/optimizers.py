@@ -87,7 +87,7 @@ def warm_start_lbfgs(optimizer: torch.optim.LBFGS, memory: LBFGSMemory) -> None:
     to them as it goes (the oldest dropped beyond its history size).
 
     torch.optim.LBFGS stores its pairs, the scale, the last direction ``d`` and step ``t`` and the last gradient
-    in its state; a zero last step makes its first update store no pair (:math:`s^	op y = 0`)."""
+    in its state; a zero last step makes its first update store no pair (:math:`s^\top y = 0`)."""
     if not isinstance(optimizer, torch.optim.LBFGS):
         raise TypeError(f"`optimizer` must be a torch.optim.LBFGS; got {type(optimizer).__name__}")
     group = optimizer.param_groups[0]
