@@ -92,6 +92,7 @@ def test_a_loaded_identification_predicts_exactly_like_the_saved_one(options, de
     x = torch.linspace(-2, 2, 14, dtype=D64).reshape(7, 2)
     assert torch.equal(module.predict_hamiltonian(x), ident.hamiltonian(x))
     assert module.hparams.recipe == "robust" and module.hparams.hamiltonian_kernel == options.get("hamiltonian_kernel", "se")
+    assert module.hparams.basis_degree == options.get("basis_degree")  # identify's levers are the module's settings
 
 
 def test_a_variational_identification_round_trips(tmp_path):

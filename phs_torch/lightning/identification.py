@@ -44,10 +44,15 @@ __all__ = ["load_identification", "save_identification"]
 #: identify()'s options that are hyperparameters of the module the identification is saved as (info["options"])
 _MODULE_OPTIONS = {
     ExactPHSLightningModule: ("max_iter", "tolerance", "tolerance_nats", "start", "noise", "coarse_points", "degree", "warn_rel_std",
-                              "disagreement"),
+                              "disagreement", "noise_scale", "iterate", "basis_degree", "basis_variance",
+                              "learn_basis_variance"),
     VariationalPHSLightningModule: ("max_iter", "start", "noise", "coarse_points", "degree", "warn_rel_std",
                                     "disagreement", "window", "band"),
 }
+
+
+#: identify()'s options whose module hyperparameter has another name (the data module's noise_scale is another option)
+_HYPERPARAMETER = {"noise_scale": "error_model_scale"}
 
 
 def save_identification(ident: Identification, path: str | Path, *, structure_spec: dict[str, Any] | None = None,
@@ -78,7 +83,7 @@ def save_identification(ident: Identification, path: str | Path, *, structure_sp
     cls = ExactPHSLightningModule if exact else VariationalPHSLightningModule
     options = dict(ident.info.get("options") or {})
     hparams: dict[str, Any] = {"structure": spec, "recipe": "robust", "hamiltonian_kernel": kernel,
-                               **{k: options[k] for k in _MODULE_OPTIONS[cls] if k in options}}
+                               **{_HYPERPARAMETER.get(k, k): options[k] for k in _MODULE_OPTIONS[cls] if k in options}}
     if not exact:
         hparams.update(num_inducing=model.num_inducing, fit_mode="collapsed", learn_inducing_locations=False)
     module = cls(**hparams)

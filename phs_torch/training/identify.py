@@ -176,7 +176,9 @@ def identify(t: Any, x: Any, structure: PHSStructure, u: Any = None, *, degree: 
     info: dict[str, Any] = {  # the settings a checkpoint keeps as its module's hyperparameters, the inputs' range
         "options": dict(max_iter=max_iter, tolerance=tolerance, tolerance_nats=tolerance_nats, start=start, noise=noise, coarse_points=coarse_points,
                         degree=degree, warn_rel_std=warn_rel_std, disagreement=disagreement, window=window, band=band,
-                        time_kernel=time_kernel, hamiltonian_kernel=hamiltonian_kernel, model=model),
+                        time_kernel=time_kernel, hamiltonian_kernel=hamiltonian_kernel, model=model,
+                        noise_scale=noise_scale, iterate=iterate, basis_degree=basis_degree,
+                        basis_variance=basis_variance, learn_basis_variance=learn_basis_variance),
         "input_range": None if U is None else {"low": U.amin(0).tolist(), "high": U.amax(0).tolist()},
     }
     with warnings.catch_warnings(record=True) as caught:
